@@ -1,0 +1,36 @@
+# `make train` and `make test` set up what is missing by themselves (a .venv with a CPU torch), idempotently.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.lapp-installed
+# The CPU build of torch is installed first so nothing pulls a multi-GB CUDA build. GPU users: see README.
+TORCH ?= torch==2.13.0
+PYTHON ?= python3
+
+.PHONY: setup test train lint bench clean-venv
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH)"
+	$(PY) -m pip install -q -e '.[dev]'
+	@$(PY) -c "import torch, sys; v = torch.__version__; print('torch', v); \
+	  sys.exit(0 if '$(TORCH)' != 'torch==2.13.0' or v.startswith('2.13.0') else 'torch was upgraded: ' + v)"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+test: setup
+	$(VENV)/bin/pytest -q
+
+train: setup
+	$(VENV)/bin/lapp tasks validate tasks/*.toml
+	$(VENV)/bin/lapp tasks show tasks/plane.toml
+
+lint: setup
+	$(VENV)/bin/ruff check src backends tests benchmarks
+
+bench: setup
+	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean-venv:
+	rm -rf $(VENV)

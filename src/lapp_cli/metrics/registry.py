@@ -1,0 +1,3 @@
+from lapp_cli.registry import Registry
+
+METRICS = Registry("metric")

@@ -1,0 +1,43 @@
+"""Finding task files by name or path."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from lapp_cli.spec.errors import SpecError
+
+
+def task_dirs() -> list[Path]:
+    """Where task names are looked up: $LAPP_TASKS_DIR, ./tasks, then the tasks shipped beside the source."""
+    dirs = []
+    if os.environ.get("LAPP_TASKS_DIR"):
+        dirs.append(Path(os.environ["LAPP_TASKS_DIR"]))
+    dirs.append(Path.cwd() / "tasks")
+    dirs.append(Path(__file__).resolve().parents[2] / "tasks")
+    seen: list[Path] = []
+    for d in dirs:
+        if d.is_dir() and d.resolve() not in seen:
+            seen.append(d.resolve())
+    return seen
+
+
+def list_tasks() -> list[Path]:
+    for d in task_dirs():
+        files = sorted(d.glob("*.toml"))
+        if files:
+            return files
+    return []
+
+
+def resolve_task(name_or_path: str) -> Path:
+    """A path to an existing file, or a task name such as ``plane`` found in the task folders."""
+    path = Path(name_or_path).expanduser()
+    if path.is_file():
+        return path
+    if path.suffix != ".toml" and os.sep not in name_or_path:
+        for d in task_dirs():
+            if (d / f"{name_or_path}.toml").is_file():
+                return d / f"{name_or_path}.toml"
+    known = ", ".join(p.stem for p in list_tasks()) or "none found"
+    raise SpecError(name_or_path, None, f"no such task file or task name (known tasks: {known})")

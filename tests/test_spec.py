@@ -1,0 +1,167 @@
+"""Task-spec parsing: defaults, extends, --set overrides and every error class."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from lapp_cli.spec import SpecError, load_task, resolved_dict
+from lapp_cli.spec.loader import dumps_toml, parse_override
+
+from .conftest import TASKS
+
+
+def write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_every_shipped_task_validates() -> None:
+    names = set()
+    for path in sorted(TASKS.glob("*.toml")):
+        spec = load_task(path)
+        names.add(spec.task.name)
+        assert spec.reward, f"{path.name} has no reward terms"
+    assert {"plane", "stairs", "obstacles", "slope", "wave", "bounding", "cadence_high", "cadence_low",
+            "jump", "backflip"} <= names
+
+
+def test_defaults_are_the_papers() -> None:
+    spec = load_task(TASKS / "plane.toml")
+    pref, ppo = spec.preference, spec.ppo
+    assert (pref.ensemble_size, pref.keep, pref.n_min, pref.n_max) == (9, 3, 30, 90)
+    assert (pref.alpha, pref.epsilon, pref.dataset_size, pref.relabel_interval) == (1.3, 0.15, 500, 100)
+    assert (pref.layers, pref.embed_dim, pref.heads) == (6, 128, 8)
+    assert (spec.prompt.segment_length, spec.prompt.pairs_per_prompt, spec.llm.samples) == (24, 5, 15)
+    assert ppo.actor_hidden == [512, 256, 128] and ppo.clip_param == 0.2 and ppo.num_steps_per_env == 24
+    assert spec.sim.policy_dt == pytest.approx(0.02)
+
+
+def test_extends_deep_merges_child_wins() -> None:
+    plane, bounding = load_task(TASKS / "plane.toml"), load_task(TASKS / "bounding.toml")
+    assert bounding.task.name == "bounding"
+    assert bounding.prompt.template == "prompts/bounding.md"
+    assert bounding.prompt.segment_length == plane.prompt.segment_length  # inherited
+    assert bounding.reward.keys() == plane.reward.keys()
+    assert any(c.metric == "sync_error" for c in bounding.teacher.criteria)
+    cadence = load_task(TASKS / "cadence_high.toml")
+    assert cadence.preference.seq_len == 8 and cadence.preference.embed_dim == 128
+
+
+def test_replace_drops_the_parents_table() -> None:
+    stairs = load_task(TASKS / "stairs.toml")
+    assert "base_height_exp" not in stairs.reward and "stumble" in stairs.reward
+    assert stairs.sim.terrain.type == "stairs"
+
+
+def test_extends_cycle_is_an_error(tmp_path: Path) -> None:
+    write(tmp_path / "a.toml", '[task]\nname = "a"\nextends = "b.toml"\n')
+    write(tmp_path / "b.toml", '[task]\nname = "b"\nextends = "a.toml"\n')
+    with pytest.raises(SpecError, match="cycle in extends: a.toml -> b.toml -> a.toml") as err:
+        load_task(tmp_path / "a.toml")
+    assert err.value.key == "task.extends"
+
+
+def test_missing_extended_file(tmp_path: Path) -> None:
+    write(tmp_path / "a.toml", '[task]\nname = "a"\nextends = "nowhere.toml"\n')
+    with pytest.raises(SpecError, match="'nowhere.toml' not found"):
+        load_task(tmp_path / "a.toml")
+
+
+def test_unknown_key_suggests_the_close_one(task_dir: Path) -> None:
+    path = write(task_dir / "typo.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[sim]\nnum_env = 4\n')
+    with pytest.raises(SpecError) as err:
+        load_task(path)
+    assert err.value.key == "sim.num_env"
+    assert "did you mean 'num_envs'" in err.value.message
+    assert err.value.file == str(path)
+
+
+def test_nested_unknown_key(task_dir: Path) -> None:
+    path = write(task_dir / "typo.toml", '[task]\nname = "t"\nextends = "plane.toml"\n'
+                 '[sim.solver]\niteration = 4\n')
+    with pytest.raises(SpecError, match="did you mean 'iterations'") as err:
+        load_task(path)
+    assert err.value.key == "sim.solver.iteration"
+
+
+def test_wrong_type_and_out_of_range(task_dir: Path) -> None:
+    path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[preference]\nbeta = "x"\n')
+    with pytest.raises(SpecError) as err:
+        load_task(path)
+    assert err.value.key == "preference.beta" and "valid number" in err.value.message
+    path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[preference]\nkeep = 12\n')
+    with pytest.raises(SpecError, match=r"keep \(12\) must not exceed ensemble_size \(9\)"):
+        load_task(path)
+    path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[sim]\nnum_envs = 0\n')
+    with pytest.raises(SpecError, match="greater than or equal to 1") as err:
+        load_task(path)
+    assert err.value.key == "sim.num_envs"
+
+
+def test_toml_syntax_error_has_line_and_column(tmp_path: Path) -> None:
+    path = write(tmp_path / "t.toml", '[task]\nname = "t"\n[sim\n')
+    with pytest.raises(SpecError, match=r"line 3, column 5"):
+        load_task(path)
+
+
+def test_missing_file_and_missing_template(task_dir: Path) -> None:
+    with pytest.raises(SpecError, match="file not found"):
+        load_task(task_dir / "absent.toml")
+    path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[prompt]\n'
+                 'template = "prompts/absent.md"\n')
+    with pytest.raises(SpecError, match="template file 'prompts/absent.md' not found") as err:
+        load_task(path)
+    assert err.value.key == "prompt.template"
+
+
+def test_unknown_names_are_spec_errors(task_dir: Path) -> None:
+    cases = {
+        '[reward]\ntracking_lin_vell = { weight = 1.0 }\n': ("reward.tracking_lin_vell", "tracking_lin_vel"),
+        '[reward]\ntracking_lin_vel = { weight = 1.0, sigmaa = 0.2 }\n': ("reward.tracking_lin_vel", "sigma"),
+        '[state]\npredictor = ["base_lin_vell"]\n': ("state.predictor[0]", "base_lin_vel"),
+        '[sim]\nbackend = "mujocoo"\n': ("sim.backend", "mujoco"),
+        '[[teacher.criteria]]\nmetric = "sync_eror"\nweight = 1.0\n': ("teacher.criteria[0].metric",
+                                                                       "sync_error"),
+    }
+    for body, (key, suggestion) in cases.items():
+        path = write(task_dir / "t.toml", f'[task]\nname = "t"\nextends = "plane.toml"\n{body}')
+        with pytest.raises(SpecError) as err:
+            load_task(path)
+        assert err.value.key == key, body
+        assert suggestion in err.value.message, body
+
+
+def test_set_overrides_are_validated() -> None:
+    spec = load_task(TASKS / "plane.toml", ["sim.num_envs=16", "preference.predictor=mlp",
+                                            "ppo.actor_hidden=[64, 64]", "llm.labeller=openai/gpt-4o-mini"])
+    assert spec.sim.num_envs == 16 and spec.preference.predictor == "mlp"
+    assert spec.ppo.actor_hidden == [64, 64] and spec.llm.labeller == "openai/gpt-4o-mini"
+    with pytest.raises(SpecError) as err:
+        load_task(TASKS / "plane.toml", ["sim.num_envs=-1"])
+    assert err.value.file == "--set" and err.value.key == "sim.num_envs"
+    with pytest.raises(SpecError, match="did you mean 'num_envs'"):
+        load_task(TASKS / "plane.toml", ["sim.num_env=4"])
+    with pytest.raises(SpecError, match="expected KEY=VALUE"):
+        parse_override("sim.num_envs")
+
+
+def test_api_key_is_never_accepted_as_the_variable_name(task_dir: Path) -> None:
+    path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[llm]\n'
+                 'api_key_env = "sk-abcdefghijklmnop"\n')
+    with pytest.raises(SpecError, match="NAME of an environment variable"):
+        load_task(path)
+
+
+def test_resolved_spec_round_trips_and_redacts_secrets(tmp_path: Path) -> None:
+    spec = load_task(TASKS / "bounding.toml", ["llm.extra={api_key = 'secret-value', top_p = 0.9}"])
+    text = dumps_toml(spec)
+    assert "secret-value" not in text and "<redacted>" in text
+    assert resolved_dict(spec)["llm"]["extra"]["top_p"] == 0.9
+    # The resolved spec is itself a valid, complete task file.
+    out = write(tmp_path / "resolved.toml", text)
+    (tmp_path / "prompts").mkdir()
+    (tmp_path / "prompts" / "bounding.md").write_text("x")
+    again = load_task(out)
+    assert again.model_dump(exclude={"llm"}) == spec.model_dump(exclude={"llm"})
