@@ -164,4 +164,5 @@ def test_resolved_spec_round_trips_and_redacts_secrets(tmp_path: Path) -> None:
     (tmp_path / "prompts").mkdir()
     (tmp_path / "prompts" / "bounding.md").write_text("x")
     again = load_task(out)
-    assert again.model_dump(exclude={"llm"}) == spec.model_dump(exclude={"llm"})
+    assert again.model_dump(exclude={"llm", "task"}) == spec.model_dump(exclude={"llm", "task"})
+    assert again.task.name == spec.task.name and again.task.extends is None

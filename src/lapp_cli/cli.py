@@ -27,7 +27,7 @@ tasks_app = typer.Typer(help="List, show and validate task files.", no_args_is_h
 app.add_typer(tasks_app, name="tasks")
 
 
-def _console(stderr: bool = False):  # noqa: ANN202 - rich is imported lazily
+def _console(stderr: bool = False):  # rich is imported lazily
     from rich.console import Console
 
     return Console(stderr=stderr, highlight=False)

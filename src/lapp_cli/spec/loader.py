@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import importlib.metadata
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 BUILTIN_BACKENDS = ("mujoco", "pybullet")
-SECRET_WORDS = ("key", "token", "secret", "password", "authorization")
+# Keys whose values are secrets wherever they appear (e.g. llm.extra.api_key); *_env keys only name a variable.
+SECRET_KEY = re.compile(r"(^|_)(api_?key|key|secret|password|token|authorization|bearer)$", re.IGNORECASE)
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -238,8 +240,7 @@ def _touches_overrides(exc: ValidationError, overrides: list[str]) -> bool:
 def redact(value: Any) -> Any:
     """A copy with any value under a secret-looking key replaced (run directories store this)."""
     if isinstance(value, dict):
-        return {k: ("<redacted>" if any(w in k.lower() for w in SECRET_WORDS) and k != "api_key_env"
-                    else redact(v)) for k, v in value.items()}
+        return {k: ("<redacted>" if SECRET_KEY.search(k) else redact(v)) for k, v in value.items()}
     if isinstance(value, list):
         return [redact(v) for v in value]
     return value

@@ -195,6 +195,7 @@ class PromptSpec(Strict):
     segment_length: int = Field(24, ge=2, le=1000)
     pairs_per_prompt: int = Field(5, ge=1, le=50)
     serialization: Literal["compact", "verbose"] = "compact"
+    pool_size: int = Field(20000, ge=2, description="full_process: segments kept in the reservoir of all seen")
 
 
 class LlmSpec(Strict):
@@ -209,6 +210,8 @@ class LlmSpec(Strict):
     concurrency: int = Field(8, ge=1, le=256)
     timeout_s: float = Field(60.0, gt=0)
     retries: int = Field(5, ge=0, le=50)
+    backoff_initial_s: float = Field(1.0, gt=0, description="first retry wait (exponential, with jitter)")
+    backoff_max_s: float = Field(60.0, gt=0, description="longest wait between retries, Retry-After included")
     max_cost_usd: float = Field(5.0, ge=0)
     on_budget: Literal["continue", "stop"] = "continue"
     price_input_per_mtok: float | None = Field(None, ge=0)
@@ -242,9 +245,11 @@ class TeacherSpec(Strict):
     criteria: list[CriterionSpec] = Field(default_factory=list)
     beta: float | None = Field(None, gt=0, description="stochastic: Bradley-Terry rationality; None = hard")
     epsilon: float = Field(0.0, ge=0, le=1, description="mistake: probability of flipping a label")
-    skip: float = Field(0.0, description="skip: mark pairs incomparable (3) when both scores are below")
+    skip: float | None = Field(None, description="skip: mark pairs incomparable (3) when both scores are "
+                               "below this; None = off")
     equal: float = Field(0.0, ge=0, description="equal: call a tie when |score difference| is below")
     gamma: float = Field(1.0, gt=0, le=1, description="myopic: weight gamma^(T-1-t) on step t")
+    seed: int | None = Field(None, description="noise and tie-break seed; None = sim.seed")
 
 
 class PreferenceSpec(Strict):

@@ -1,0 +1,194 @@
+"""Segment metrics on constructed sequences with answers known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lapp_cli.metrics import METRICS
+from lapp_cli.metrics.library import compute, episode_metric, episode_metrics, unwrapped_pitch
+from lapp_cli.state import STATE_VARIABLES
+
+DT = 0.02
+
+
+def batch(*sequences: list) -> np.ndarray:
+    return np.stack([np.asarray(s, dtype=np.float32) for s in sequences])
+
+
+def repeat(pattern: list[list[int]], times: int) -> list[list[int]]:
+    return [row for _ in range(times) for row in pattern]
+
+
+BOUND = repeat([[1, 1, 0, 0]] * 3 + [[0, 0, 1, 1]] * 3, 4)  # front pair, then rear pair
+# trot with a double-support step between the diagonals: 4 of every 6 steps are fully unsynchronised
+TROT = repeat([[1, 0, 0, 1]] * 2 + [[1, 1, 1, 1]] + [[0, 1, 1, 0]] * 2 + [[1, 1, 1, 1]], 4)
+PRONK = repeat([[1, 1, 1, 1]] * 3 + [[0, 0, 0, 0]] * 3, 4)
+
+
+def metric(name: str, dt: float = DT, **arrays_and_params) -> np.ndarray:
+    seg = {k: v for k, v in arrays_and_params.items() if k in STATE_VARIABLES}
+    params = {k: v for k, v in arrays_and_params.items() if k not in STATE_VARIABLES}
+    return compute(name, seg, dt, params)
+
+
+TESTED: set[str] = set()
+
+
+def covers(*names: str):
+    TESTED.update(names)
+    return lambda fn: fn
+
+
+@covers("sync_error", "trot_sync_error", "pronk_sync_error")
+def test_sync_errors_on_known_gaits():
+    contacts = batch(BOUND, TROT, PRONK)
+    np.testing.assert_allclose(metric("sync_error", feet_contacts=contacts), [0.0, 4 / 3, 0.0])
+    np.testing.assert_allclose(metric("trot_sync_error", feet_contacts=contacts), [2.0, 0.0, 0.0])
+    # bound and trot are 2-2 splits (2 feet must change) except the trot's all-down steps
+    np.testing.assert_allclose(metric("pronk_sync_error", feet_contacts=contacts), [2.0, 4 / 3, 0.0])
+    one_odd = batch([[1, 1, 1, 0]] * 5 + [[0, 0, 0, 0]] * 5)
+    np.testing.assert_allclose(metric("pronk_sync_error", feet_contacts=one_odd), [0.5])
+
+
+def counted_contacts(touchdowns: list[int], steps: int, start_down: list[bool]) -> np.ndarray:
+    """(steps, 4) contacts with exactly ``touchdowns[i]`` 0 -> 1 transitions for foot i."""
+    c = np.zeros((steps, 4), dtype=np.float32)
+    for foot, (count, down) in enumerate(zip(touchdowns, start_down, strict=True)):
+        c[:, foot] = 1.0 if down else 0.0
+        for k in range(count):
+            t = 5 + 10 * k
+            c[t - 3:t, foot] = 0.0  # a 3-step flight ending at step t
+            c[t:t + 4, foot] = 1.0
+    return c
+
+
+@covers("cadence", "touchdown_rate", "contact_fraction")
+def test_cadence_counts_touchdowns_per_foot_per_second():
+    # 100 steps at 0.02 s = 2 s; touch-downs per foot 3, 2, 4, 1; a foot that starts down is not a touch-down
+    c = counted_contacts([3, 2, 4, 1], 100, [True, False, True, False])
+    assert ((c[1:] > 0) & (c[:-1] == 0)).sum(axis=0).tolist() == [3, 2, 4, 1]
+    seg = batch(c)
+    np.testing.assert_allclose(metric("cadence", feet_contacts=seg), [(3 + 2 + 4 + 1) / 4 / 2.0])
+    cadence = metric("cadence", feet_contacts=seg)
+    np.testing.assert_allclose(metric("touchdown_rate", feet_contacts=seg), cadence)
+    np.testing.assert_allclose(metric("touchdown_rate", feet_contacts=seg, foot="RL"), [2.0])
+    np.testing.assert_allclose(metric("cadence", dt=0.01, feet_contacts=seg), [2.5])
+    fractions = [metric("contact_fraction", feet_contacts=seg, foot=f)[0] for f in ("FL", "FR", "RL", "RR")]
+    np.testing.assert_allclose(fractions, c.mean(axis=0))
+    np.testing.assert_allclose(metric("contact_fraction", feet_contacts=seg), [c.mean()])
+    np.testing.assert_allclose(metric("contact_fraction", feet_contacts=batch(BOUND)), [0.5])
+
+
+@covers("foot_slip")
+def test_foot_slip_only_counts_contact_steps():
+    contacts = batch([[1, 1, 0, 0], [1, 0, 0, 0]])
+    speeds = batch([[0.2, 0.4, 9.0, 9.0], [0.6, 9.0, 9.0, 9.0]])  # 9 m/s in the air must be ignored
+    np.testing.assert_allclose(metric("foot_slip", feet_contacts=contacts, feet_slip_speed=speeds),
+                               [(0.2 + 0.4 + 0.6) / 3])
+    np.testing.assert_allclose(metric("foot_slip", feet_contacts=contacts, feet_slip_speed=speeds, foot="FL"),
+                               [0.4])
+    np.testing.assert_allclose(metric("foot_slip", feet_contacts=contacts, feet_slip_speed=speeds, foot="RR"),
+                               [0.0])  # never in contact
+
+
+@covers("velocity_error", "forward_velocity", "lateral_velocity_abs", "yaw_rate_abs")
+def test_velocity_metrics():
+    vel = batch([[1.0, 0.2, 0.0], [2.0, -0.4, 0.1]], [[1.5, 0.0, 0.0], [1.5, 0.0, 0.0]])
+    cmd = batch([[1.5, 0.0, 0.0]] * 2, [[1.5, 0.0, 0.0]] * 2)
+    ang = batch([[0.0, 0.0, 0.5], [0.0, 0.0, -1.5]], [[0.0, 0.0, 0.0]] * 2)
+    np.testing.assert_allclose(metric("velocity_error", base_lin_vel=vel, command=cmd), [0.5, 0.0])
+    np.testing.assert_allclose(metric("forward_velocity", base_lin_vel=vel), [1.5, 1.5])
+    np.testing.assert_allclose(metric("lateral_velocity_abs", base_lin_vel=vel), [0.3, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(metric("yaw_rate_abs", base_ang_vel=ang), [1.0, 0.0])
+
+
+@covers("height_error", "attitude_error", "upright", "max_height")
+def test_posture_metrics():
+    h = batch([[0.30], [0.40], [0.34], [0.20]])
+    np.testing.assert_allclose(metric("height_error", base_height=h), [(0.04 + 0.06 + 0 + 0.14) / 4],
+                               atol=1e-7)
+    np.testing.assert_allclose(metric("height_error", base_height=h, target=0.3),
+                               [(0 + 0.1 + 0.04 + 0.1) / 4], atol=1e-7)
+    np.testing.assert_allclose(metric("max_height", base_height=h), [0.4], rtol=1e-6)
+    rpy = batch([[0.1, -0.2, 3.0], [-0.3, 0.0, -3.0]])  # yaw does not count
+    np.testing.assert_allclose(metric("attitude_error", base_rpy=rpy), [0.3], rtol=1e-6)
+    tilt = np.radians([0, 30, 40, 90, 180])  # pitch angles; gravity z = -cos
+    g = batch(np.stack([np.sin(tilt), 0 * tilt, -np.cos(tilt)], axis=1))
+    np.testing.assert_allclose(metric("upright", projected_gravity=g), [2 / 5])
+    np.testing.assert_allclose(metric("upright", projected_gravity=g, threshold=0.7), [3 / 5])
+
+
+def gravity_in_body(pitch: np.ndarray, roll: float = 0.0) -> np.ndarray:
+    """Projected gravity R^T (0, 0, -1) for the rotation R = R_x(roll) R_y(pitch) of the base."""
+    out = []
+    for p in pitch:
+        ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+        rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
+        r = ry @ rx
+        out.append(r.T @ np.array([0.0, 0.0, -1.0]))
+    return np.array(out)
+
+
+@covers("backflip_rotation")
+def test_backflip_rotation_from_unwrapped_pitch():
+    # R_y with a negative angle lifts the nose: body x axis gets a positive world z component
+    nose = np.array([[np.cos(-0.3), 0, np.sin(-0.3)], [0, 1, 0], [-np.sin(-0.3), 0, np.cos(-0.3)]])[:, 0]
+    assert nose[2] > 0
+    turns = -np.linspace(0.0, 2.5 * np.pi, 200)  # 1.25 backward turns, 0.04 rad per step
+    g_back = gravity_in_body(turns)
+    g_fwd = gravity_in_body(-turns)
+    g_half_back = gravity_in_body(np.concatenate([turns[:100], turns[99::-1]]))  # out to 224 deg and back
+    g_rolled = gravity_in_body(turns, roll=0.2)
+    seg = batch(g_back, g_fwd, g_half_back, g_rolled)
+    got = metric("backflip_rotation", projected_gravity=seg)
+    np.testing.assert_allclose(got[:3], [450.0, 0.0, -np.degrees(turns[99])], atol=1e-3)
+    assert got[3] == pytest.approx(450.0, abs=1e-3)  # a little roll changes nothing in the sagittal plane
+    # Euler pitch folds back at 90 deg; the unwrapped pitch keeps counting
+    np.testing.assert_allclose(unwrapped_pitch(g_back), turns, atol=1e-6)
+
+
+@covers("base_contact_rate", "collision_rate")
+def test_body_contact_rates():
+    base = batch([[0], [1], [1], [0]])
+    coll = batch([[0], [2], [0], [1]])
+    np.testing.assert_allclose(metric("base_contact_rate", base_contact=base), [0.5])
+    np.testing.assert_allclose(metric("collision_rate", collisions=coll), [0.5])
+
+
+def test_every_metric_is_tested_and_documented():
+    assert set(METRICS) == TESTED
+    for name, entry in METRICS.items():
+        assert entry.doc and entry.requires and set(entry.requires) <= set(STATE_VARIABLES), name
+
+
+def test_batched_equals_one_at_a_time():
+    rng = np.random.default_rng(3)
+    seg = {name: rng.normal(size=(5, 24, *STATE_VARIABLES[name].shape)) for name in STATE_VARIABLES}
+    for name in ("feet_contacts", "base_contact", "collisions"):
+        seg[name] = (seg[name] > 0).astype(np.float64)
+    for name in METRICS:
+        together = compute(name, seg, DT)
+        assert together.shape == (5,) and together.dtype == np.float64, name
+        alone = [episode_metric(name, {k: v[b] for k, v in seg.items()}, DT) for b in range(5)]
+        np.testing.assert_allclose(together, alone, err_msg=name)
+
+
+def test_episode_helpers():
+    bound_ep = {"feet_contacts": np.asarray(BOUND, dtype=np.float32)}
+    trot_ep = {"feet_contacts": np.asarray(TROT[:18], dtype=np.float32)}  # episodes of different lengths
+    assert episode_metric("sync_error", trot_ep, DT) == pytest.approx(4 / 3)
+    np.testing.assert_allclose(episode_metrics("sync_error", [bound_ep, trot_ep], DT), [0.0, 4 / 3])
+    np.testing.assert_allclose(episode_metrics("contact_fraction", [bound_ep], DT, {"foot": "FL"}), [0.5])
+
+
+def test_clear_errors():
+    seg = {"feet_contacts": batch(BOUND)}
+    with pytest.raises(KeyError, match="needs state variable"):
+        compute("velocity_error", seg, DT)
+    with pytest.raises(ValueError, match="no parameter 'treshold'"):
+        compute("upright", {"projected_gravity": batch([[0, 0, -1.0]])}, DT, {"treshold": 0.5})
+    with pytest.raises(ValueError, match="foot must be one of"):
+        compute("contact_fraction", seg, DT, {"foot": "left"})
+    with pytest.raises(KeyError, match="unknown metric"):
+        compute("sync_eror", seg, DT)
