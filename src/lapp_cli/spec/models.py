@@ -33,7 +33,8 @@ class TaskInfo(Strict):
 
 class SolverSpec(Strict):
     cone: Literal["pyramidal", "elliptic"] = "pyramidal"
-    impratio: float = Field(1.0, ge=1.0)
+    impratio: float = Field(10.0, ge=1.0, description="friction-to-normal impedance ratio; 10 keeps a "
+                            "loaded foot from creeping (1 lets it slide ~3 cm/s at 0.9 mu N) at no extra cost")
     iterations: int = Field(4, ge=1, le=1000)
     ls_iterations: int = Field(8, ge=1, le=1000)
     nthread: int = Field(0, ge=0, description="0 = one thread per available core")
@@ -44,6 +45,8 @@ class ControlSpec(Strict):
     kp: float = Field(20.0, ge=0)
     kd: float = Field(0.5, ge=0)
     clip_actions: float = Field(100.0, gt=0)
+    soft_joint_limit: float = Field(0.9, gt=0, le=1, description="share of each joint range, about its "
+                                    "middle, inside which joint_limit_violation is 0")
 
 
 class TerrainSpec(Strict):
@@ -100,9 +103,14 @@ class TerminationSpec(Strict):
 
 class InitSpec(Strict):
     base_height: float = Field(0.42, gt=0)
+    joint_pos_scale: Range = Field((0.5, 1.5), description="reset joints to default x U(range), clipped "
+                                   "to the joint limits")
+    base_vel: float = Field(0.5, ge=0, description="reset base linear and angular velocity U(-v, v) each")
     default_joint_pos: dict[str, float] = Field(
         default_factory=lambda: {"hip_left": 0.1, "hip_right": -0.1, "thigh_front": 0.8,
                                  "thigh_rear": 1.0, "calf": -1.5})
+
+    _check_scale = field_validator("joint_pos_scale")(_ordered)
 
     @field_validator("default_joint_pos")
     @classmethod
@@ -237,6 +245,8 @@ class CriterionSpec(Strict):
     gate: str | None = Field(None, description="metric that must be >= gate_min for this term to count")
     gate_min: float = 0.5
     gate_params: dict[str, Any] = Field(default_factory=dict)
+    gate_fallback: float = Field(0.0, description="metric value used while the gate is closed: 0 = the term "
+                                 "does not count; a penalty's worst value makes failing the gate never pay")
 
 
 class TeacherSpec(Strict):

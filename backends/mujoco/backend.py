@@ -1,0 +1,393 @@
+"""The MuJoCo backend: many Go2s stepped by ``mujoco.batch.Batch``, filling the named state.
+
+Per policy step the Python work is a fixed number of vectorised numpy operations, whatever num_envs:
+write the PD targets into ``ctrl``, one ``Batch.step`` call of ``decimation`` substeps (the PD law runs
+in MuJoCo's position actuators), then read ``qpos``/``qvel``/``sensordata`` into float32 arrays that
+``state`` exposes to torch without copies (``torch.from_numpy``).
+
+The batch is persistent and each step ends with the position and velocity stages computed at the new
+state (free there: the next step continues from them), so positions, velocities and contact detection
+in ``state`` are current; contact forces and ``torques`` are those of the last physics substep.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import TYPE_CHECKING, Any
+
+import mujoco
+import numpy as np
+import torch
+from mujoco import batch as mj_batch
+
+from backends.base import StepResult
+from backends.mujoco.model import compile_model, restitution_solref, sensor_index
+from backends.mujoco.rotations import from_pitch, gravity_in_body, rotate, rotate_inverse, rpy
+from backends.mujoco.streams import EnvStreams
+from backends.robots import Robot, load_robot
+from backends.terrain import build_terrain
+from lapp_cli.state import STATE_VARIABLES
+
+if TYPE_CHECKING:
+    from lapp_cli.spec.models import SimSpec
+
+CONTACT_FORCE = 1.0  # N: a foot / the base touches the ground above this force
+COLLISION_FORCE = 0.1  # N: a thigh / calf counts as a collision above this force
+MAX_SPEED = 500.0  # m/s or rad/s: any qvel beyond is an exploded simulation
+SPAWN_JITTER = 0.5  # m: half-width of the random xy offset around the tile centre
+_BAD_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                  mujoco.mjtWarning.mjWARN_BADQACC)]
+_VEL = int(mujoco.mjtStage.mjSTAGE_VEL)
+_NONE = int(mujoco.mjtStage.mjSTAGE_NONE)
+
+
+def _norm3(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def resolve_robot(name: str) -> Robot:
+    """``go2`` (or another file in backends/robots), or ``menagerie:<name>`` when that package is there."""
+    if name.startswith("menagerie:"):
+        from backends.mujoco.menagerie import load_menagerie_robot
+
+        return load_menagerie_robot(name.partition(":")[2])
+    return load_robot(name)
+
+
+def default_pose(robot: Robot, groups: dict[str, float]) -> np.ndarray:
+    """Default joint angles from the spec's groups (hip_left/right, thigh_front/rear, calf)."""
+    out = []
+    for joint in robot.joint_names:
+        leg, part = joint[:2], joint.split("_")[1]
+        if part == "hip":
+            out.append(groups["hip_left"] if leg[1] == "L" else groups["hip_right"])
+        elif part == "thigh":
+            out.append(groups["thigh_front"] if leg[0] == "F" else groups["thigh_rear"])
+        else:
+            out.append(groups["calf"])
+    return np.array(out)
+
+
+class MujocoBackend:
+    def __init__(self, sim: SimSpec, device: str = "cpu") -> None:
+        if device != "cpu":
+            raise ValueError("the MuJoCo backend fills CPU tensors; move them to the device above it")
+        self.sim = sim
+        self.robot = resolve_robot(sim.robot)
+        self.terrain = build_terrain(sim.terrain, seed=sim.seed)
+        self.model, self.layout = compile_model(self.robot, sim, self.terrain)
+        self.num_envs = sim.num_envs
+        self.num_actions = len(self.robot.joint_names)
+        self.decimation = sim.decimation
+        self.dt = sim.dt * sim.decimation
+        self.max_episode_length = max(1, round(sim.episode_length_s / self.dt))
+        self.nthread = sim.solver.nthread or available_cores()
+        self.batch = mj_batch.Batch(self.model, self.num_envs, nthread=self.nthread, persistent=True)
+        self._qpos = self.batch.bind("qpos")
+        self._qvel = self.batch.bind("qvel")
+        self._ctrl = self.batch.bind("ctrl")
+        self._sensordata = self.batch.bind("sensordata")
+        self._actuator_force = self.batch.bind("actuator_force")
+        self._streams = EnvStreams(self.num_envs, sim.seed)
+        self._setup_constants()
+        self._setup_state()
+        self.reset()
+
+    # ------------------------------------------------------------------ setup
+    def _setup_constants(self) -> None:
+        robot, sim, lay = self.robot, self.sim, self.layout
+        self.default_joint_pos = default_pose(robot, sim.init.default_joint_pos)
+        joints = robot.actuated_joints
+        self._joint_lo = np.array([j.range[0] for j in joints])  # type: ignore[index]
+        self._joint_hi = np.array([j.range[1] for j in joints])  # type: ignore[index]
+        mid, half = 0.5 * (self._joint_lo + self._joint_hi), 0.5 * (self._joint_hi - self._joint_lo)
+        self._soft_lo = mid - sim.control.soft_joint_limit * half
+        self._soft_hi = mid + sim.control.soft_joint_limit * half
+        self._foot_radius = np.array([robot.foot_radius(f) for f in robot.feet])
+        self._i_foot_pos = sensor_index(lay.foot_pos, 3)
+        self._i_foot_vel = sensor_index(lay.foot_linvel, 3)
+        self._i_foot_ang = sensor_index(lay.foot_angvel, 3)
+        self._i_foot_force = sensor_index(lay.foot_contact, 4)[:, 1:]
+        self._i_base_force = sensor_index(lay.base_contact, 4)[:, 1:]
+        self._i_collision_force = sensor_index(lay.collision, 4)[:, 1:]
+        # which penalised body (thighs, then calves) each collision sensor belongs to
+        owners = list(range(len(robot.thighs)))
+        owners += [len(robot.thighs) + i for i, c in enumerate(robot.calves) for _ in robot.non_foot_geoms(c)]
+        self._collision_member = np.zeros((len(owners), len(robot.thighs) + len(robot.calves)), np.float32)
+        self._collision_member[np.arange(len(owners)), owners] = 1.0
+        self._resample_steps = max(1, round(sim.commands.resample_s / self.dt))
+        push = sim.randomization.push_interval_s
+        self._push_steps = max(1, round(push / self.dt)) if push else 0
+        self._foot_geoms = np.array([self.model.geom(f).id for f in robot.feet])
+        self._terrain_geoms = np.array([g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == 0])
+        self._body_mass0 = self.model.body_mass.copy()
+        self._body_inertia0 = self.model.body_inertia.copy()
+        self._base_body = self.model.body(robot.base).id
+
+    def _setup_state(self) -> None:
+        n = self.num_envs
+        self._np: dict[str, np.ndarray] = {
+            name: np.zeros((n, *var.shape), dtype=np.float32) for name, var in STATE_VARIABLES.items()}
+        self.state: dict[str, torch.Tensor] = {k: torch.from_numpy(v) for k, v in self._np.items()}
+        self.episode_step = np.zeros(n, dtype=np.int64)
+        self._last_joint_vel = np.zeros((n, self.num_actions), dtype=np.float32)
+        self._last_contact = np.zeros((n, 4), dtype=bool)
+        self._warn_seen = np.zeros(n, dtype=np.int64)
+        self._target = np.zeros((n, self.num_actions))
+
+    # ------------------------------------------------------------------ protocol
+    def reset(self, ids: torch.Tensor | np.ndarray | None = None) -> None:
+        rows = self._rows(ids)
+        if not len(rows):
+            return
+        self._randomize_model(rows)
+        self.batch.reset(rows, stage=_NONE)  # state written before a reset would be discarded
+        self._spawn(rows)
+        self.batch.forward(rows)
+        self._warn_seen[rows] = self._warning_counts()[rows]
+        s = self._np
+        self._read(rows)
+        for name in ("actions", "last_actions", "joint_acc", "feet_air_time", "feet_last_air_time",
+                     "feet_touchdown", "time"):
+            s[name][rows] = 0.0
+        s["last_base_rpy"][rows] = s["base_rpy"][rows]
+        s["last_projected_gravity"][rows] = s["projected_gravity"][rows]
+        s["base_height_max"][rows] = s["base_height"][rows]
+        self._last_joint_vel[rows] = s["joint_vel"][rows]
+        self._last_contact[rows] = s["feet_contacts"][rows] > 0
+        self.episode_step[rows] = 0
+        self._sample_commands(rows)
+
+    def step(self, actions: torch.Tensor) -> StepResult:
+        s = self._np
+        a = np.asarray(actions.detach().cpu().numpy(), dtype=np.float32)
+        clip = self.sim.control.clip_actions
+        s["last_actions"][:] = s["actions"]
+        np.clip(a, -clip, clip, out=s["actions"])
+        np.multiply(s["actions"], self.sim.control.action_scale, out=self._target)
+        self._target += self.default_joint_pos
+        self._ctrl[:] = self._target
+        self._push()
+        s["last_base_rpy"][:] = s["base_rpy"]
+        s["last_projected_gravity"][:] = s["projected_gravity"]
+        self._last_joint_vel[:] = s["joint_vel"]
+
+        failed = self._advance()
+        everyone = slice(None)
+        self._read(everyone)
+        failed |= self._exploded()
+        self._bookkeep()
+        nan_resets = int(failed.sum())
+        if nan_resets:
+            for arr in s.values():  # keep rewards and observations finite until the caller resets them
+                np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        terminated = self._terminated() | failed
+        time_outs = (self.episode_step >= self.max_episode_length) & ~terminated
+        due = np.flatnonzero((self.episode_step % self._resample_steps == 0) & ~terminated & ~time_outs)
+        if len(due):
+            self._sample_commands(due)
+        return StepResult(terminated=torch.from_numpy(terminated), time_outs=torch.from_numpy(time_outs),
+                          info={"nan_resets": nan_resets})
+
+    def ground_height(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        h = self.terrain.height(np.asarray(x.detach().cpu().numpy()), np.asarray(y.detach().cpu().numpy()))
+        return torch.from_numpy(h.astype(np.float32))
+
+    def close(self) -> None:
+        self.batch = None  # type: ignore[assignment]
+
+    # ------------------------------------------------------------------ physics
+    def _advance(self) -> np.ndarray:
+        """Step the batch; flag envs that MuJoCo rejected or auto-reset (bad qpos/qvel/qacc)."""
+        failed = np.zeros(self.num_envs, dtype=bool)
+        try:
+            self.batch.step(nstep=self.decimation, stage=_VEL)
+        except mj_batch.SimulationError as exc:
+            failed[exc.ids] = True
+        counts = self._warning_counts()
+        failed |= counts > self._warn_seen
+        self._warn_seen[:] = counts
+        return failed
+
+    def _warning_counts(self) -> np.ndarray:
+        return self.batch.warning[:, _BAD_WARNINGS, 1].sum(axis=1)
+
+    def _exploded(self) -> np.ndarray:
+        qpos, qvel = self._qpos, self._qvel
+        finite = np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1)
+        finite &= np.isfinite(self._sensordata).all(axis=1)
+        with np.errstate(invalid="ignore"):
+            calm = np.abs(qvel).max(axis=1) < MAX_SPEED
+        return ~(finite & calm)
+
+    def _push(self) -> None:
+        if not self._push_steps:
+            return
+        due = np.flatnonzero((self.episode_step > 0) & (self.episode_step % self._push_steps == 0))
+        if not len(due):
+            return
+        v = self.sim.randomization.push_vel
+        self._qvel[due, 0:2] += self._streams.uniform(due, -v, v, 2)  # the batch steps from written state
+
+    # ------------------------------------------------------------------ resets
+    def _rows(self, ids: torch.Tensor | np.ndarray | None) -> np.ndarray:
+        if ids is None:
+            return np.arange(self.num_envs, dtype=np.int32)
+        arr = ids.detach().cpu().numpy() if isinstance(ids, torch.Tensor) else np.asarray(ids)
+        if arr.dtype == bool:
+            arr = np.flatnonzero(arr)
+        return np.unique(arr.astype(np.int64)).astype(np.int32)
+
+    def _spawn(self, rows: np.ndarray) -> None:
+        init, rand, st = self.sim.init, self.sim.randomization, self._streams
+        n = len(rows)
+        origin = self.terrain.origins[rows % self.terrain.num_tiles]
+        xy = origin + st.uniform(rows, -SPAWN_JITTER, SPAWN_JITTER, 2)
+        ground = self.terrain.height(xy[:, 0], xy[:, 1])
+        height = np.full(n, init.base_height)
+        quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        if rand.air_start_fraction > 0:
+            u = st.uniform(rows, 0.0, 1.0, 3)
+            air = u[:, 0] < rand.air_start_fraction
+            lo, hi = rand.air_start_height
+            height = np.where(air, lo + (hi - lo) * u[:, 1], height)
+            lo, hi = rand.air_start_pitch
+            quat = np.where(air[:, None], from_pitch(lo + (hi - lo) * u[:, 2]), quat)
+        qpos, qvel = self._qpos, self._qvel
+        qpos[rows, 0:2] = xy
+        qpos[rows, 2] = ground + height
+        qpos[rows, 3:7] = quat
+        lo, hi = init.joint_pos_scale
+        joints = self.default_joint_pos * st.uniform(rows, lo, hi, self.num_actions)
+        qpos[rows, 7:] = np.clip(joints, self._joint_lo, self._joint_hi)
+        qvel[rows] = 0.0
+        if init.base_vel > 0:
+            qvel[rows, 0:6] = st.uniform(rows, -init.base_vel, init.base_vel, 6)
+        self._ctrl[rows] = self.default_joint_pos
+
+    def _randomize_model(self, rows: np.ndarray) -> None:
+        rand, st = self.sim.randomization, self._streams
+        if rand.friction is not None:
+            mu = st.uniform(rows, *rand.friction, 1)
+            friction = self.batch.expand("geom_friction")
+            foot_mu = np.array([self.robot.geom(f).contact.friction[0] for f in self.robot.feet])
+            friction[rows[:, None], self._foot_geoms[None, :], 0] = mu * foot_mu
+            friction[rows[:, None], self._terrain_geoms[None, :], 0] = mu
+        if rand.restitution is not None:
+            e = st.uniform(rows, *rand.restitution, 1)
+            foot = self.robot.foot_contact
+            solref = self.batch.expand("geom_solref")
+            solref[rows[:, None], self._foot_geoms[None, :]] = restitution_solref(e, foot.solref, foot.solimp)
+        if rand.mass_scale is None and rand.added_mass is None:
+            return
+        scale = st.uniform(rows, *(rand.mass_scale or (1.0, 1.0)), 1)
+        added = st.uniform(rows, *(rand.added_mass or (0.0, 0.0)), 1)[:, 0]
+        mass = self.batch.expand("body_mass")
+        inertia = self.batch.expand("body_inertia")
+        mass[rows] = self._body_mass0 * scale
+        inertia[rows] = self._body_inertia0 * scale[:, :, None]
+        base = self._base_body
+        scaled_base = mass[rows, base].copy()
+        mass[rows, base] = scaled_base + added
+        inertia[rows, base] *= ((scaled_base + added) / scaled_base)[:, None]  # same shape, heavier
+        self.batch.set_const(rows)
+
+    def _sample_commands(self, rows: np.ndarray) -> None:
+        c = self.sim.commands
+        cmd = self._np["command"]
+        if not c.enabled:
+            cmd[rows] = 0.0
+            return
+        lo = np.array([c.lin_vel_x[0], c.lin_vel_y[0], c.ang_vel_yaw[0]])
+        hi = np.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
+        cmd[rows] = self._streams.uniform(rows, lo, hi, 3)
+
+    # ------------------------------------------------------------------ state
+    def _read(self, rows: np.ndarray | slice) -> None:
+        """Instantaneous entries of the state for ``rows`` from qpos, qvel and sensordata."""
+        s = self._np
+        qpos, qvel, sd = self._qpos[rows], self._qvel[rows], self._sensordata[rows]
+        quat, lin_w, ang_b = qpos[:, 3:7], qvel[:, 0:3], qvel[:, 3:6]  # free joint: world lin, body ang
+        s["base_pos"][rows] = qpos[:, 0:3]
+        s["base_lin_vel_world"][rows] = lin_w
+        s["base_lin_vel"][rows] = rotate_inverse(quat, lin_w)
+        s["base_ang_vel"][rows] = ang_b
+        s["base_ang_vel_world"][rows] = rotate(quat, ang_b)
+        s["projected_gravity"][rows] = gravity_in_body(quat)
+        s["base_rpy"][rows] = rpy(quat)
+        ground = self.terrain.height(qpos[:, 0], qpos[:, 1])
+        s["ground_height"][rows, 0] = ground
+        s["base_height"][rows, 0] = qpos[:, 2] - ground
+
+        foot_pos, foot_vel, foot_ang = sd[:, self._i_foot_pos], sd[:, self._i_foot_vel], sd[:, self._i_foot_ang]
+        force = -sd[:, self._i_foot_force]  # the sensor reports the foot's push on the ground
+        contact = _norm3(force) > CONTACT_FORCE
+        s["feet_contact_forces"][rows] = force
+        s["feet_contacts"][rows] = contact
+        r = self._foot_radius
+        bottom = foot_pos[:, :, 2] - r
+        s["feet_heights"][rows] = bottom - self.terrain.height(foot_pos[:, :, 0], foot_pos[:, :, 1])
+        # velocity of the sphere's lowest point: v + w x (0, 0, -r)
+        slip_x = foot_vel[:, :, 0] - r * foot_ang[:, :, 1]
+        slip_y = foot_vel[:, :, 1] + r * foot_ang[:, :, 0]
+        s["feet_slip_speed"][rows] = np.hypot(slip_x, slip_y) * contact
+
+        q, qd = qpos[:, 7:], qvel[:, 6:]
+        s["joint_pos"][rows] = q
+        s["joint_vel"][rows] = qd
+        s["joint_pos_rel"][rows] = q - self.default_joint_pos
+        s["joint_limit_violation"][rows] = (np.maximum(self._soft_lo - q, 0.0)
+                                            + np.maximum(q - self._soft_hi, 0.0))
+        s["torques"][rows] = self._actuator_force[rows]
+        s["base_contact"][rows, 0] = (_norm3(sd[:, self._i_base_force]) > CONTACT_FORCE).any(axis=1)
+        hit = _norm3(sd[:, self._i_collision_force]) > COLLISION_FORCE
+        s["collisions"][rows, 0] = ((hit.astype(np.float32) @ self._collision_member) > 0).sum(axis=1)
+
+    def _bookkeep(self) -> None:
+        """Entries that depend on the previous policy step (all envs)."""
+        s, dt = self._np, self.dt
+        np.subtract(s["joint_vel"], self._last_joint_vel, out=s["joint_acc"])
+        s["joint_acc"] /= dt
+        contact = s["feet_contacts"] > 0
+        touchdown = contact & ~self._last_contact
+        air = s["feet_air_time"]
+        air += dt
+        s["feet_touchdown"][:] = touchdown
+        np.copyto(s["feet_last_air_time"], air, where=touchdown)
+        air[contact] = 0.0
+        self._last_contact[:] = contact
+        np.maximum(s["base_height_max"], s["base_height"], out=s["base_height_max"])
+        self.episode_step += 1
+        s["time"][:, 0] = self.episode_step * dt
+
+    def _terminated(self) -> np.ndarray:
+        t, s = self.sim.termination, self._np
+        out = np.zeros(self.num_envs, dtype=bool)
+        if t.base_contact:
+            out |= s["base_contact"][:, 0] > 0
+        if t.max_roll is not None:
+            out |= np.abs(s["base_rpy"][:, 0]) > t.max_roll
+        if t.max_pitch is not None:
+            out |= np.abs(s["base_rpy"][:, 1]) > t.max_pitch
+        if t.min_base_height is not None:
+            out |= s["base_height"][:, 0] < t.min_base_height
+        return out
+
+    def __repr__(self) -> str:
+        return (f"MujocoBackend(robot={self.robot.name!r}, terrain={self.terrain.kind!r}, "
+                f"num_envs={self.num_envs}, nthread={self.nthread})")
+
+    def info(self) -> dict[str, Any]:
+        """What a benchmark or a run log wants to know about this simulation."""
+        o = self.model.opt
+        return {"robot": self.robot.name, "terrain": self.terrain.kind, "num_envs": self.num_envs,
+                "nthread": self.nthread, "dt": float(o.timestep), "decimation": self.decimation,
+                "cone": "elliptic" if o.cone == mujoco.mjtCone.mjCONE_ELLIPTIC else "pyramidal",
+                "impratio": float(o.impratio), "iterations": int(o.iterations)}

@@ -1,0 +1,48 @@
+"""Vectorised quaternion helpers (numpy, MuJoCo order w x y z, body -> world)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross costs several axis moves per call; this is the same product, row by row
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """q (n, 4) applied to v (n, 3): body-frame vectors in the world frame."""
+    w, u = q[:, :1], q[:, 1:]
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
+
+
+def rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """World-frame vectors v (n, 3) in the body frame of q (n, 4)."""
+    w, u = q[:, :1], q[:, 1:]
+    t = 2.0 * _cross(u, v)
+    return v - w * t + _cross(u, t)
+
+
+def gravity_in_body(q: np.ndarray) -> np.ndarray:
+    """The world's (0, 0, -1) in the body frame of q (n, 4): the third row of R, negated."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([2.0 * (w * y - x * z), -2.0 * (y * z + w * x), 2.0 * (x * x + y * y) - 1.0], axis=1)
+
+
+def rpy(q: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (ZYX Euler angles) of q (n, 4), (n, 3)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
+def from_pitch(pitch: np.ndarray) -> np.ndarray:
+    """Quaternions (n, 4) of rotations by ``pitch`` about the y axis."""
+    half = 0.5 * pitch
+    zeros = np.zeros_like(half)
+    return np.stack([np.cos(half), zeros, np.sin(half), zeros], axis=1)

@@ -1,0 +1,195 @@
+"""Robot descriptions: one simulator-neutral TOML per robot, loaded into typed dataclasses.
+
+Each backend builds its own model (MJCF, URDF, ...) from these; nothing here imports a simulator.
+Conventions: SI units, radians, positions relative to the parent body, quaternions w x y z.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+ROBOTS_DIR = Path(__file__).resolve().parent
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    friction: tuple[float, float, float]  # sliding, torsional, rolling
+    condim: int
+    margin: float
+    solref: tuple[float, float]  # time constant s, damping ratio
+    solimp: tuple[float, float, float]
+    priority: int
+
+
+@dataclass(frozen=True)
+class Geom:
+    name: str  # given in the file (feet), else "<body>_geom<i>"
+    type: str  # "box" | "cylinder" | "sphere"
+    size: tuple[float, ...]  # box: half-extents; cylinder: radius, half-length (local z); sphere: radius
+    pos: Vec3
+    quat: Quat
+    contact: ContactParams
+    is_foot: bool
+
+
+@dataclass(frozen=True)
+class Joint:
+    name: str
+    type: str  # "free" | "hinge"
+    axis: Vec3 = (0.0, 0.0, 1.0)
+    range: tuple[float, float] | None = None
+    torque_limit: float | None = None
+    damping: float = 0.0
+    armature: float = 0.0
+    frictionloss: float = 0.0
+
+
+@dataclass(frozen=True)
+class Body:
+    name: str
+    parent: str
+    pos: Vec3
+    mass: float
+    inertial_pos: Vec3
+    inertial_quat: Quat
+    inertia: Vec3  # principal moments, in the frame given by inertial_quat
+    joint: Joint | None  # None: welded to the parent
+    geoms: tuple[Geom, ...]
+    quat: Quat = (1.0, 0.0, 0.0, 0.0)  # orientation relative to the parent
+
+
+@dataclass(frozen=True)
+class Robot:
+    name: str
+    base: str
+    feet: tuple[str, ...]  # foot geom names (FL FR RL RR), spheres in the calves
+    hips: tuple[str, ...]
+    thighs: tuple[str, ...]
+    calves: tuple[str, ...]
+    base_height: float
+    target_base_height: float
+    default_joint_pos: dict[str, float]
+    bodies: tuple[Body, ...]  # tree order: a parent comes before its children
+    foot_contact: ContactParams
+    body_contact: ContactParams
+    source: Path = field(default=Path(), compare=False)
+
+    @property
+    def actuated_joints(self) -> tuple[Joint, ...]:
+        return tuple(b.joint for b in self.bodies if b.joint is not None and b.joint.type == "hinge")
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.actuated_joints)
+
+    @property
+    def total_mass(self) -> float:
+        return sum(b.mass for b in self.bodies)
+
+    def body(self, name: str) -> Body:
+        for b in self.bodies:
+            if b.name == name:
+                return b
+        raise KeyError(f"robot {self.name!r} has no body {name!r}")
+
+    def geom(self, name: str) -> Geom:
+        for b in self.bodies:
+            for g in b.geoms:
+                if g.name == name:
+                    return g
+        raise KeyError(f"robot {self.name!r} has no geom {name!r}")
+
+    def foot_radius(self, foot: str) -> float:
+        return self.geom(foot).size[0]
+
+    def non_foot_geoms(self, body: str) -> tuple[str, ...]:
+        return tuple(g.name for g in self.body(body).geoms if not g.is_foot)
+
+
+def _tuple(value: Any, n: int, what: str) -> Any:  # Any: the callers know n
+    out = tuple(float(v) for v in value)
+    if len(out) != n:
+        raise ValueError(f"{what}: expected {n} numbers, got {len(out)}")
+    return out
+
+
+def _contact(table: dict[str, Any]) -> ContactParams:
+    return ContactParams(
+        friction=_tuple(table["friction"], 3, "friction"),
+        condim=int(table["condim"]), margin=float(table["margin"]),
+        solref=_tuple(table["solref"], 2, "solref"),
+        solimp=_tuple(table["solimp"], 3, "solimp"),
+        priority=int(table["priority"]))
+
+
+def _joint(table: dict[str, Any] | None, defaults: dict[str, Any]) -> Joint | None:
+    if table is None:
+        return None
+    if table.get("type") == "free":
+        return Joint(name=table["name"], type="free")
+    return Joint(
+        name=table["name"], type="hinge", axis=_tuple(table["axis"], 3, "axis"),
+        range=_tuple(table["range"], 2, "range"),
+        torque_limit=float(table["torque_limit"]),
+        damping=float(table.get("damping", defaults["damping"])),
+        armature=float(table.get("armature", defaults["armature"])),
+        frictionloss=float(table.get("frictionloss", defaults["frictionloss"])))
+
+
+def load_robot(name_or_path: str | Path = "go2") -> Robot:
+    """Load ``backends/robots/<name>.toml`` (or a path to such a file)."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = ROBOTS_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in ROBOTS_DIR.glob("*.toml")))
+        raise FileNotFoundError(f"no robot description {path}; built-in robots: {known}")
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    head = data["robot"]
+    contacts = {kind: _contact(table) for kind, table in data["contact"].items()}
+    bodies = []
+    seen = {"world"}
+    for b in data["body"]:
+        if b["parent"] not in seen:
+            raise ValueError(f"{path.name}: body {b['name']!r} comes before its parent {b['parent']!r}")
+        seen.add(b["name"])
+        geoms = tuple(
+            Geom(name=g.get("name", f"{b['name']}_geom{i}"), type=g["type"], size=tuple(float(s) for s in g["size"]),
+                 pos=_tuple(g.get("pos", (0, 0, 0)), 3, "pos"),
+                 quat=_tuple(g.get("quat", (1, 0, 0, 0)), 4, "quat"),
+                 contact=contacts[g.get("contact", "body")], is_foot=g.get("contact") == "foot")
+            for i, g in enumerate(b.get("geoms", [])))
+        bodies.append(Body(
+            name=b["name"], parent=b["parent"], pos=_tuple(b["pos"], 3, "pos"),
+            mass=float(b["mass"]),
+            inertial_pos=_tuple(b.get("inertial_pos", (0, 0, 0)), 3, "inertial_pos"),
+            inertial_quat=_tuple(b.get("inertial_quat", (1, 0, 0, 0)), 4, "inertial_quat"),
+            inertia=_tuple(b.get("inertia", (0, 0, 0)), 3, "inertia"),
+            joint=_joint(b.get("joint"), data["joint_defaults"]), geoms=geoms,
+            quat=_tuple(b.get("quat", (1, 0, 0, 0)), 4, "quat")))
+    robot = Robot(
+        name=head["name"], base=head["base"], feet=tuple(head["feet"]), hips=tuple(head["hips"]),
+        thighs=tuple(head["thighs"]), calves=tuple(head["calves"]), base_height=float(head["base_height"]),
+        target_base_height=float(head["target_base_height"]),
+        default_joint_pos={k: float(v) for k, v in head["default_joint_pos"].items()},
+        bodies=tuple(bodies), foot_contact=contacts["foot"], body_contact=contacts["body"], source=path)
+    for foot in robot.feet:
+        if not robot.geom(foot).is_foot:
+            raise ValueError(f"{path.name}: foot {foot!r} is not a geom with contact = \"foot\"")
+    missing = set(robot.joint_names) ^ set(robot.default_joint_pos)
+    if missing:
+        raise ValueError(f"{path.name}: default_joint_pos and the joints disagree on {sorted(missing)}")
+    return robot
+
+
+__all__ = ["Body", "ContactParams", "Geom", "Joint", "Robot", "load_robot"]
