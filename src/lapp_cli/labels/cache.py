@@ -1,0 +1,79 @@
+"""A persistent reply cache: every paid answer is kept, so a rerun or a resumed run never pays twice.
+
+One SQLite file (``replies.sqlite`` in the cache folder).  Each reply is a row keyed by the SHA-256 of
+(model, messages, sample index); it is committed as soon as it arrives, and SQLite's journal makes each
+commit atomic, so a crash loses at most the requests still in flight.  Rows hold the reply text, its
+share of the call's tokens and cost, and nothing else: no request headers, no API key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+FILE_NAME = "replies.sqlite"
+
+
+def cache_key(model: str, messages: Sequence[Mapping[str, str]], sample: int) -> str:
+    blob = json.dumps({"model": model, "messages": list(messages), "sample": sample},
+                      sort_keys=True, ensure_ascii=False)
+    return hashlib.sha256(blob.encode("utf-8")).hexdigest()
+
+
+@dataclass(frozen=True)
+class CachedReply:
+    content: str
+    prompt_tokens: int
+    completion_tokens: int
+    cost_usd: float | None
+
+
+class ReplyCache:
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder).expanduser()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.path = self.folder / FILE_NAME
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across a process crash
+        self._db.execute("CREATE TABLE IF NOT EXISTS replies (key TEXT PRIMARY KEY, model TEXT, sample INTEGER, "
+                         "content TEXT, prompt_tokens INTEGER, completion_tokens INTEGER, cost_usd REAL, "
+                         "created REAL)")
+
+    def get(self, model: str, messages: Sequence[Mapping[str, str]], samples: Sequence[int]
+            ) -> dict[int, CachedReply]:
+        keys = {cache_key(model, messages, i): i for i in samples}
+        if not keys:
+            return {}
+        marks = ",".join("?" * len(keys))
+        with self._lock:
+            rows = self._db.execute(f"SELECT key, content, prompt_tokens, completion_tokens, cost_usd FROM replies "
+                                    f"WHERE key IN ({marks})", list(keys)).fetchall()
+        return {keys[k]: CachedReply(c, int(p), int(o), cost) for k, c, p, o, cost in rows}
+
+    def put(self, model: str, messages: Sequence[Mapping[str, str]], replies: Mapping[int, CachedReply]) -> None:
+        rows = [(cache_key(model, messages, i), model, i, r.content, r.prompt_tokens, r.completion_tokens,
+                 r.cost_usd, time.time()) for i, r in replies.items()]
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.executemany("INSERT OR REPLACE INTO replies VALUES (?, ?, ?, ?, ?, ?, ?, ?)", rows)
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    def __len__(self) -> int:
+        with self._lock:
+            return int(self._db.execute("SELECT COUNT(*) FROM replies").fetchone()[0])
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()

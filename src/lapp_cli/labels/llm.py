@@ -1,0 +1,361 @@
+"""The LLM labeller: any litellm model string, asked ``samples`` times per prompt, majority vote per pair.
+
+- Async with at most ``concurrency`` requests in flight.
+- ``n`` samples in one call where the provider supports it (``use_n`` = None asks litellm), else one
+  call per sample.
+- Retries (tenacity) with exponential backoff and jitter for rate limits, timeouts, connection and
+  server errors; a Retry-After header from the server is honoured.  litellm's and the OpenAI client's
+  own retries are switched off so that only this policy runs.
+- Every reply goes to the persistent cache (``labels.cache``) the moment it arrives; cached samples are
+  never requested again.
+- Cost from the usage of each call (``labels.cost``); ``max_cost_usd`` is checked before each request.
+- The API key is read from the environment variable ``llm.api_key_env`` (or the provider's default
+  variable, read by litellm) and only ever handed to litellm: it is not cached, logged or stored.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import email.utils
+import os
+import random
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import tenacity
+
+from lapp_cli.labels.base import (
+    LabelBatch,
+    LabelContext,
+    LabelCounts,
+    LabellerError,
+    agreement_rate,
+    batch_from_votes,
+)
+from lapp_cli.labels.cache import CachedReply, ReplyCache
+from lapp_cli.labels.cost import Budget, Pricing
+from lapp_cli.labels.parse import ReplyError, parse_reply
+from lapp_cli.pairs import PairSet
+from lapp_cli.prompts import Prompt, PromptBuilder, count_tokens, import_litellm
+from lapp_cli.spec.models import TaskSpec
+
+RETRY_STATUS = {408, 409, 429}
+FATAL_STATUS = {401, 402, 403, 404}
+
+
+class BudgetExceeded(RuntimeError):
+    """Raised with ``on_budget = "stop"``; ``batch`` holds the labels obtained before the cap."""
+
+    def __init__(self, message: str, batch: LabelBatch) -> None:
+        super().__init__(message)
+        self.batch = batch
+
+
+class _Refused(Exception):
+    """The budget refused a request (never retried)."""
+
+
+def supports_n(model: str) -> bool:
+    litellm = import_litellm()
+    try:
+        name, provider, _, _ = litellm.get_llm_provider(model)
+        params = litellm.get_supported_openai_params(model=name, custom_llm_provider=provider) or []
+    except Exception:  # an unknown provider: fall back to one call per sample
+        return False
+    return "n" in params
+
+
+def _status(exc: BaseException) -> int | None:
+    code = getattr(exc, "status_code", None)
+    return code if isinstance(code, int) else None
+
+
+def is_retryable(exc: BaseException) -> bool:
+    litellm = import_litellm()
+    if isinstance(exc, (litellm.Timeout, litellm.APIConnectionError, litellm.RateLimitError,
+                        litellm.InternalServerError, litellm.ServiceUnavailableError, litellm.BadGatewayError)):
+        return True
+    code = _status(exc)
+    return code is not None and (code in RETRY_STATUS or code >= 500)
+
+
+def retry_after_seconds(exc: BaseException) -> float | None:
+    """Seconds the server asked us to wait (Retry-After / retry-after-ms), if it said."""
+    headers: Any = getattr(exc, "litellm_response_headers", None) or getattr(
+        getattr(exc, "response", None), "headers", None)
+    if not headers:
+        return None
+    try:
+        ms = headers.get("retry-after-ms")
+        if ms is not None:
+            return max(float(ms) / 1000.0, 0.0)
+        value = headers.get("retry-after")
+        if value is None:
+            return None
+        try:
+            return max(float(value), 0.0)
+        except ValueError:
+            when = email.utils.parsedate_to_datetime(value)
+            return max(when.timestamp() - time.time(), 0.0)
+    except (TypeError, ValueError, AttributeError):
+        return None
+
+
+class wait_retry_after_or_backoff(tenacity.wait.wait_base):
+    """The server's Retry-After when given (capped), else exponential backoff with jitter."""
+
+    def __init__(self, initial: float, maximum: float) -> None:
+        self.maximum = maximum
+        self.backoff = tenacity.wait_exponential(multiplier=initial, max=maximum) + tenacity.wait_random(0, initial)
+
+    def __call__(self, retry_state: tenacity.RetryCallState) -> float:
+        exc = retry_state.outcome.exception() if retry_state.outcome else None
+        asked = retry_after_seconds(exc) if exc is not None else None
+        if asked is not None:
+            return min(asked + random.uniform(0, 0.1), self.maximum)
+        return float(self.backoff(retry_state))
+
+
+@dataclass
+class _PromptResult:
+    replies: dict[int, str] = field(default_factory=dict)
+    budget_skipped: bool = False
+    request_errors: int = 0
+    last_error: str = ""
+
+
+class LitellmLabeller:
+    def __init__(self, spec: TaskSpec, *, spent_usd: float = 0.0, builder: PromptBuilder | None = None) -> None:
+        self.spec, self.llm = spec, spec.llm
+        self.model = spec.llm.labeller
+        self.name = self.model
+        self.builder = builder or PromptBuilder(spec)
+        self.use_n = supports_n(self.model) if spec.llm.use_n is None else spec.llm.use_n
+        self.pricing = Pricing(self.model, spec.llm)
+        self.budget = Budget(spec.llm.max_cost_usd, spent_usd)
+        self.cache = ReplyCache(spec.llm.cache)
+        seed = spec.teacher.seed if spec.teacher.seed is not None else spec.sim.seed
+        self.rng = np.random.default_rng(seed + 2)
+        self._teacher = None
+        if spec.llm.scripted_agreement and spec.teacher.criteria:
+            from lapp_cli.labels.scripted import ScriptedTeacher
+
+            self._teacher = ScriptedTeacher(spec.teacher, spec.sim.policy_dt, seed)
+
+    @property
+    def spent_usd(self) -> float:
+        return self.budget.spent
+
+    def _api_key(self) -> str | None:
+        name = self.llm.api_key_env
+        if name is None:
+            return None  # litellm reads the provider's default variable (e.g. OPENAI_API_KEY)
+        key = os.environ.get(name)
+        if not key:
+            raise LabellerError(f"environment variable {name} (llm.api_key_env) is not set")
+        return key
+
+    # --- public --------------------------------------------------------------------------------
+
+    def label(self, pairs: PairSet, context: LabelContext | None = None) -> LabelBatch:
+        prompts = self.builder.prompts(pairs)
+        api_key = self._api_key()
+        coro = self._run(prompts, api_key, context)
+        try:
+            asyncio.get_running_loop()
+        except RuntimeError:
+            results, stats = asyncio.run(coro)
+        else:  # called from inside an event loop (e.g. a notebook): run on a private loop in a thread
+            with concurrent.futures.ThreadPoolExecutor(1) as pool:
+                results, stats = pool.submit(asyncio.run, coro).result()
+        batch = self._collect(pairs, prompts, results, stats)
+        if batch.budget_hit and self.llm.on_budget == "stop":
+            raise BudgetExceeded(batch.notes[-1], batch)
+        return batch
+
+    # --- async core ----------------------------------------------------------------------------
+
+    async def _run(self, prompts: Sequence[Prompt], api_key: str | None, context: LabelContext | None
+                   ) -> tuple[list[_PromptResult], dict[str, Any]]:
+        stats: dict[str, Any] = {"prompt_tokens": 0, "completion_tokens": 0, "cost": 0.0, "cost_unknown": 0,
+                                 "cached_cost": 0.0, "cached_cost_unknown": 0, "requests": 0, "retries": 0,
+                                 "cache_hits": 0}
+        sem = asyncio.Semaphore(self.llm.concurrency)
+        done = 0
+
+        async def one(p: Prompt) -> _PromptResult:
+            nonlocal done
+            result = await self._prompt(p, api_key, sem, stats)
+            done += 1
+            if context is not None and context.progress is not None:
+                context.progress(done, len(prompts))
+            return result
+
+        tasks = [asyncio.ensure_future(one(p)) for p in prompts]
+        try:
+            results = list(await asyncio.gather(*tasks))
+        except BaseException:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            raise
+        return results, stats
+
+    async def _prompt(self, prompt: Prompt, api_key: str | None, sem: asyncio.Semaphore,
+                      stats: dict[str, Any]) -> _PromptResult:
+        messages = prompt.messages
+        samples = range(self.llm.samples)
+        cached = self.cache.get(self.model, messages, samples)
+        result = _PromptResult({i: r.content for i, r in cached.items()})
+        stats["cache_hits"] += len(cached)
+        for r in cached.values():
+            if r.cost_usd is None:
+                stats["cached_cost_unknown"] += 1
+            else:
+                stats["cached_cost"] += r.cost_usd
+        missing = [i for i in samples if i not in cached]
+        if not missing:
+            return result
+        if self.budget.exhausted:  # nothing more will be sent: keep what the cache had
+            result.budget_skipped = True
+            return result
+        counted = await asyncio.to_thread(count_tokens, self.model, messages)
+        groups = [missing] if self.use_n else [[i] for i in missing]
+
+        async def fetch(group: list[int]) -> None:
+            try:
+                replies = await self._request(messages, group, counted, api_key, sem, stats)
+            except _Refused:
+                result.budget_skipped = True
+                return
+            except LabellerError:
+                raise
+            except Exception as exc:  # counted and reported by type only: messages may quote request details
+                result.request_errors += 1
+                result.last_error = f"{type(exc).__name__}" + (f", HTTP {_status(exc)}" if _status(exc) else "")
+                return
+            result.replies.update({i: r.content for i, r in replies.items()})
+
+        await asyncio.gather(*(fetch(g) for g in groups))
+        return result
+
+    async def _request(self, messages: list[dict[str, str]], group: list[int], counted: int,
+                       api_key: str | None, sem: asyncio.Semaphore, stats: dict[str, Any]) -> dict[int, CachedReply]:
+        litellm = import_litellm()
+        n = len(group)
+        estimate = self.pricing.estimate(counted, n, self.llm.max_tokens, use_n=True)
+        kwargs: dict[str, Any] = {"model": self.model, "messages": messages, "temperature": self.llm.temperature,
+                                  "max_tokens": self.llm.max_tokens, "timeout": self.llm.timeout_s,
+                                  "max_retries": 0, "num_retries": 0, **self.llm.extra}
+        if n > 1:
+            kwargs["n"] = n
+        if self.llm.api_base:
+            kwargs["api_base"] = self.llm.api_base
+        if api_key is not None:
+            kwargs["api_key"] = api_key
+
+        async def attempt() -> Any:
+            async with sem:
+                if not self.budget.reserve(estimate):
+                    raise _Refused
+                try:
+                    response = await litellm.acompletion(**kwargs)
+                except BaseException as exc:
+                    # a timed-out request may still be billed: keep its estimate charged
+                    self.budget.settle(estimate, estimate if isinstance(exc, litellm.Timeout) else None)
+                    raise
+                usage = getattr(response, "usage", None)
+                p_tok = int(getattr(usage, "prompt_tokens", 0) or 0)
+                c_tok = int(getattr(usage, "completion_tokens", 0) or 0)
+                cost = self.pricing.cost(p_tok, c_tok) if usage is not None else estimate
+                self.budget.settle(estimate, cost)
+                stats["requests"] += 1
+                stats["prompt_tokens"] += p_tok
+                stats["completion_tokens"] += c_tok
+                if cost is None:
+                    stats["cost_unknown"] += 1
+                else:
+                    stats["cost"] += cost
+                return response, p_tok, c_tok, cost
+
+        def fatal(exc: BaseException) -> bool:
+            return _status(exc) in FATAL_STATUS
+
+        def before_sleep(state: tenacity.RetryCallState) -> None:
+            stats["retries"] += 1
+
+        retrying = tenacity.AsyncRetrying(
+            stop=tenacity.stop_after_attempt(self.llm.retries + 1),
+            wait=wait_retry_after_or_backoff(self.llm.backoff_initial_s, self.llm.backoff_max_s),
+            retry=tenacity.retry_if_exception(lambda e: not isinstance(e, _Refused) and is_retryable(e)),
+            before_sleep=before_sleep, reraise=True)
+        try:
+            response, p_tok, c_tok, cost = await retrying(attempt)
+        except _Refused:
+            raise
+        except Exception as exc:
+            if fatal(exc):
+                raise LabellerError(f"{self.model}: {type(exc).__name__} (HTTP {_status(exc)}); "
+                                    "check the model name, llm.api_base and the API key variable") from None
+            raise
+        contents = [getattr(c.message, "content", None) or "" for c in response.choices][:n]
+        share = len(contents) or 1
+        replies = {i: CachedReply(text, p_tok // share, c_tok // share, None if cost is None else cost / share)
+                   for i, text in zip(group, contents, strict=False)}
+        await asyncio.to_thread(self.cache.put, self.model, messages, replies)
+        return replies
+
+    # --- votes ---------------------------------------------------------------------------------
+
+    def _collect(self, pairs: PairSet, prompts: Sequence[Prompt], results: Sequence[_PromptResult],
+                 stats: Mapping[str, Any]) -> LabelBatch:
+        counts = LabelCounts()
+        votes = np.zeros((len(pairs), 4), dtype=np.int32)
+        for prompt, res in zip(prompts, results, strict=True):
+            k = len(prompt.index)
+            valid = []
+            for i in sorted(res.replies):
+                counts.replies += 1
+                try:
+                    valid.append(parse_reply(res.replies[i], k))
+                except ReplyError:
+                    counts.errors += 1
+            counts.request_errors += res.request_errors
+            counts.budget_skipped += int(res.budget_skipped and not valid)
+            if not valid:
+                counts.failed_prompts += int(not res.budget_skipped)
+                continue
+            arr = np.asarray(valid, dtype=np.int64)
+            for label in range(4):
+                votes[prompt.index, label] = (arr == label).sum(axis=0)
+                counts.samples[label] += int((arr == label).sum())
+        counts.requests, counts.retries, counts.cache_hits = stats["requests"], stats["retries"], stats["cache_hits"]
+        batch, winner = batch_from_votes(pairs, votes, self.rng, self.name, counts)
+        batch.prompt_tokens, batch.completion_tokens = stats["prompt_tokens"], stats["completion_tokens"]
+        batch.cost_usd = None if stats["cost_unknown"] else stats["cost"]
+        batch.cached_cost_usd = None if stats["cached_cost_unknown"] else stats["cached_cost"]
+        errors = [r.last_error for r in results if r.last_error]
+        if errors:
+            batch.notes.append(f"{counts.request_errors} request(s) failed after {self.llm.retries} retries "
+                               f"(last: {errors[-1]}); their pairs are unlabelled")
+        if not self.pricing.known:
+            batch.notes.append(f"cost unknown: {self.model} is not in litellm's price map and the task file "
+                               "gives no llm.price_input_per_mtok / price_output_per_mtok; "
+                               "max_cost_usd cannot be enforced")
+        if self._teacher is not None and len(pairs):
+            if "dt" in pairs.meta:
+                self._teacher.dt = float(pairs.meta["dt"])
+            try:
+                batch.agreement, batch.agreement_pairs = agreement_rate(winner, self._teacher.ideal(pairs))
+            except KeyError as exc:
+                batch.notes.append(f"no scripted agreement: {exc.args[0]}")
+        if self.budget.exhausted:
+            batch.budget_hit = True
+            what = "stopping" if self.llm.on_budget == "stop" else "continuing with the labels it has"
+            batch.notes.append(f"budget cap max_cost_usd = ${self.llm.max_cost_usd:g} reached "
+                               f"(spent ${self.budget.spent:.4f}); {counts.budget_skipped} prompt(s) not sent; {what}")
+        return batch

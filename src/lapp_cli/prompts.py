@@ -1,0 +1,267 @@
+"""Prompt rendering: a task's template (system message) plus its segment pairs (user message).
+
+Templates live in ``prompts/<task>.md``; their placeholder syntax is documented in ``prompts/README.md``.
+The variable descriptions are generated from ``lapp_cli.state`` so they never drift from the data.
+
+Two serialisations of the numbers:
+
+- ``compact`` (default): one line per component, the TOML's decimals per variable, no leading zero
+  (``.52``, ``-.03``), trailing zeros cut, a component that never changes printed once, binary variables
+  (unit ``0/1``, e.g. feet contacts) as one digit group per step (``1101``), no brackets.
+- ``verbose``: whole arrays per variable with 3 decimals, the paper's style, kept for comparison.
+
+litellm is imported lazily (``import_litellm``) with its price map read offline.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from lapp_cli.state import StateVar, describe
+
+if TYPE_CHECKING:
+    from lapp_cli.pairs import PairSet
+    from lapp_cli.spec.models import LlmVar, TaskSpec
+
+Style = Literal["compact", "verbose"]
+PLACEHOLDER = re.compile(r"\{\{\s*([a-z_]+)(?::([A-Za-z0-9_]+))?\s*\}\}")
+COMMENT = re.compile(r"<!--.*?-->\s*", re.DOTALL)
+PLACEHOLDERS = ("variables", "data_format", "var:NAME", "segment_length", "segment_seconds", "step_seconds",
+                "pairs_per_prompt", "reply_example", "command_vx_range", "task_description")
+# The model whose tokenizer and prices stand in when the labeller is not an LLM (the paper's model).
+REFERENCE_MODEL = "gpt-4o-mini"
+
+
+def import_litellm() -> Any:
+    """litellm with its bundled price map (no network at import) and no tokenizer downloads."""
+    os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+    import litellm
+
+    litellm.disable_hf_tokenizer_download = True
+    litellm.suppress_debug_info = True
+    return litellm
+
+
+def count_tokens(model: str, messages: Sequence[Mapping[str, str]]) -> int:
+    """Tokens of a chat request by litellm's offline counter (the provider's tokenizer where bundled)."""
+    return int(import_litellm().token_counter(model=model, messages=list(messages)))
+
+
+def template_path(spec: TaskSpec) -> Path:
+    """The template file named by ``prompt.template``: next to the task file, its parent, the cwd, or
+    the shipped ``prompts/`` folder."""
+    from lapp_cli.spec.loader import find_file
+
+    source = Path(getattr(spec, "_source", None) or Path.cwd() / "task.toml")
+    found = find_file(spec.prompt.template, source)
+    if found is None:
+        shipped = Path(__file__).resolve().parents[2] / spec.prompt.template
+        if shipped.is_file():
+            return shipped
+        raise FileNotFoundError(f"prompt template {spec.prompt.template!r} not found")
+    return found
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """One request: the chat messages and the pairs (row indices into the PairSet) it asks about."""
+
+    system: str
+    user: str
+    index: np.ndarray
+
+    @property
+    def messages(self) -> list[dict[str, str]]:
+        return [{"role": "system", "content": self.system}, {"role": "user", "content": self.user}]
+
+
+def display_name(var: LlmVar) -> str:
+    return var.label or var.name
+
+
+def _is_binary(sv: StateVar) -> bool:
+    return sv.unit == "0/1"
+
+
+def _component_names(sv: StateVar) -> list[str]:
+    """Names of the flattened components, e.g. ['x', 'y', 'z'] or ['FL.x', ...] for (4, 3)."""
+    if sv.size == 1:
+        return [""]
+    if len(sv.shape) == 1:
+        return list(sv.labels) if len(sv.labels) == sv.size else [str(i) for i in range(sv.size)]
+    rows, cols = sv.shape[0], sv.size // sv.shape[0]
+    row_names = ("FL", "FR", "RL", "RR") if rows == 4 else tuple(str(i) for i in range(rows))
+    col_names = sv.labels if len(sv.labels) == cols else tuple(str(i) for i in range(cols))
+    return [f"{r}.{c}" for r in row_names for c in col_names]
+
+
+def fmt_compact(values: np.ndarray, decimals: int) -> list[str]:
+    """Numbers with ``decimals`` places, no leading zero, no trailing zeros, no negative zero."""
+    out = []
+    for x in np.round(np.asarray(values, dtype=np.float64), decimals):
+        if not np.isfinite(x):
+            out.append(str(x))
+            continue
+        s = f"{x:.{decimals}f}"
+        if "." in s:
+            s = s.rstrip("0").rstrip(".")
+        if s in ("-0", ""):
+            s = "0"
+        if s.startswith("0."):
+            s = s[1:]
+        elif s.startswith("-0."):
+            s = "-" + s[2:]
+        out.append(s)
+    return out
+
+
+def serialize_segment(segment: Mapping[str, np.ndarray], llm_vars: Sequence[LlmVar], style: Style) -> str:
+    """One segment (``name -> (T, *shape)``) as text lines, one block per variable in ``llm_vars`` order."""
+    lines: list[str] = []
+    for var in llm_vars:
+        sv = describe(var.name)
+        arr = np.asarray(segment[var.name], dtype=np.float64).reshape(len(segment[var.name]), -1)
+        name = display_name(var)
+        if style == "verbose":
+            rows = [f"{x:.3f}" for x in arr[:, 0]] if arr.shape[1] == 1 else \
+                ["[" + ", ".join(f"{x:.3f}" for x in row) + "]" for row in arr]
+            lines.append(f"{name}: [" + ", ".join(rows) + "]")
+            continue
+        if _is_binary(sv):
+            digits = (arr > 0.5).astype(int)
+            lines.append(f"{name}: " + " ".join("".join(map(str, row)) for row in digits))
+            continue
+        for j, comp in enumerate(_component_names(sv)):
+            values = fmt_compact(arr[:, j], var.decimals)
+            key = f"{name}.{comp}" if comp else name
+            if len(set(values)) == 1:
+                lines.append(f"{key}: {values[0]} (all steps)")
+            else:
+                lines.append(f"{key}: " + " ".join(values))
+    return "\n".join(lines)
+
+
+def describe_variables(llm_vars: Sequence[LlmVar], segment_length: int, style: Style) -> str:
+    """The generated ``{{variables}}`` block: meaning, unit, frame, shape and component order."""
+    items = []
+    for i, var in enumerate(llm_vars, 1):
+        sv = describe(var.name)
+        shape = f"shape ({', '.join(str(d) for d in (segment_length, *sv.shape))}) per segment" if sv.size > 1 \
+            else f"one value per step, {segment_length} per segment"
+        comps = _component_names(sv)
+        order = f"; components in order: {' '.join(comps)}" if sv.size > 1 else ""
+        frame = f", frame: {sv.frame}" if sv.frame not in ("-", "") else ""
+        unit = "0 or 1" if _is_binary(sv) else sv.unit
+        shown = f"shown to {var.decimals} decimal{'s' if var.decimals != 1 else ''}" \
+            if style == "compact" and not _is_binary(sv) else ""
+        extra = f"; {shown}" if shown else ""
+        items.append(f"{i}. {display_name(var)}: {sv.description}. Unit: {unit}{frame}; {shape}{order}{extra}.")
+    return "\n".join(items)
+
+
+def describe_format(llm_vars: Sequence[LlmVar], segment_length: int, style: Style) -> str:
+    """The generated ``{{data_format}}`` paragraph: how the numbers in the user message are laid out."""
+    if style == "verbose":
+        return (f"Data layout: each variable is one line holding its whole array, {segment_length} rows (one per "
+                "step, oldest first) of its components, every number with 3 decimals.")
+    text = (f"Data layout: every component of a variable is one line, \"variable.component: \" followed by its "
+            f"{segment_length} values from the oldest step to the newest, separated by spaces; a variable with "
+            "one component has no \".component\". Numbers leave out the leading zero and trailing zeros "
+            "(.5 means 0.50, -.03 means -0.03). A line ending in \"(all steps)\" holds one value that stayed the "
+            "same for the whole segment.")
+    binary = [v for v in llm_vars if _is_binary(describe(v.name))]
+    for var in binary:
+        comps = " ".join(_component_names(describe(var.name)))
+        text += (f" {display_name(var)} is one line of {segment_length} digit groups, one group per step, digits "
+                 f"in the order {comps}: 1 = on the ground, 0 = in the air.")
+    return text
+
+
+def reply_example(n: int) -> str:
+    pattern = [0, 1, 1, 0, 2, 1, 0, 0, 1, 3]
+    return "[" + ", ".join(str(pattern[i % len(pattern)]) for i in range(n)) + "]"
+
+
+class PromptBuilder:
+    """Renders a task's prompts. ``style`` defaults to the TOML's ``prompt.serialization``."""
+
+    def __init__(self, spec: TaskSpec, template: str | None = None, style: Style | None = None) -> None:
+        self.spec = spec
+        self.style: Style = style or spec.prompt.serialization
+        raw = template if template is not None else template_path(spec).read_text(encoding="utf-8")
+        self.template = COMMENT.sub("", raw).strip() + "\n"
+        self.llm_vars = list(spec.state.llm)
+        if "{{variables}}" not in self.template.replace(" ", ""):
+            raise ValueError("prompt template has no {{variables}} placeholder")
+        self._system: dict[tuple[int, int, float], str] = {}
+
+    def system(self, n_pairs: int, segment_length: int | None = None, dt: float | None = None) -> str:
+        T = segment_length or self.spec.prompt.segment_length
+        dt = dt or self.spec.sim.policy_dt
+        key = (n_pairs, T, dt)
+        if key not in self._system:
+            self._system[key] = self._render(n_pairs, T, dt)
+        return self._system[key]
+
+    def _render(self, n_pairs: int, T: int, dt: float) -> str:
+        shown = {v.name: display_name(v) for v in self.llm_vars}
+        vx = self.spec.sim.commands.lin_vel_x
+        values = {
+            "variables": describe_variables(self.llm_vars, T, self.style),
+            "data_format": describe_format(self.llm_vars, T, self.style),
+            "segment_length": str(T),
+            "segment_seconds": f"{T * dt:.3g}",
+            "step_seconds": f"{dt:.3g}",
+            "pairs_per_prompt": str(n_pairs),
+            "reply_example": reply_example(n_pairs),
+            "command_vx_range": f"{vx[0]:g} and {vx[1]:g} m/s",
+            "task_description": self.spec.task.description,
+        }
+
+        def substitute(match: re.Match[str]) -> str:
+            key, arg = match.group(1), match.group(2)
+            if key == "var":
+                if arg not in shown:
+                    raise ValueError(f"prompt template refers to {{{{var:{arg}}}}}, but {arg!r} is not in "
+                                     f"[state].llm ({', '.join(shown)})")
+                return shown[arg]
+            if key not in values or arg is not None:
+                raise ValueError(f"unknown placeholder {match.group(0)!r} in the prompt template; "
+                                 f"known: {', '.join(PLACEHOLDERS)}")
+            return values[key]
+
+        text = PLACEHOLDER.sub(substitute, self.template)
+        if "{{" in text:
+            bad = text[text.index("{{"):].split("}}")[0] + "}}"
+            raise ValueError(f"malformed placeholder {bad!r} in the prompt template")
+        return text
+
+    def user(self, pairs: PairSet, index: Sequence[int]) -> str:
+        blocks = []
+        for k, i in enumerate(index, 1):
+            parts = [f"Pair {k}"]
+            for side in (0, 1):
+                seg = {v.name: pairs.segments[v.name][i, side] for v in self.llm_vars}
+                parts.append(f"Segment {side}\n{serialize_segment(seg, self.llm_vars, self.style)}")
+            blocks.append("\n".join(parts))
+        return "\n\n".join(blocks)
+
+    def prompts(self, pairs: PairSet, pairs_per_prompt: int | None = None) -> list[Prompt]:
+        """All prompts for ``pairs``, ``pairs_per_prompt`` pairs each (the last one may hold fewer)."""
+        missing = [v.name for v in self.llm_vars if v.name not in pairs.segments]
+        if missing:
+            raise KeyError(f"the pairs lack state variable(s) {', '.join(missing)} named in [state].llm")
+        k = pairs_per_prompt or self.spec.prompt.pairs_per_prompt
+        dt = float(pairs.meta.get("dt") or self.spec.sim.policy_dt)
+        out = []
+        for start in range(0, len(pairs), k):
+            index = np.arange(start, min(start + k, len(pairs)))
+            out.append(Prompt(self.system(len(index), pairs.segment_length, dt), self.user(pairs, index), index))
+        return out

@@ -1,0 +1,224 @@
+"""Segments: rolling per-env capture of named state, and pair sampling for the labeller.
+
+``SegmentBuffer`` keeps, for every env, the last ``segment_length`` policy steps of the variables it was
+asked for (a ring buffer shared by all envs: every env records once per step).  It never returns a window
+that spans a reset: ``end_episodes(done)`` is called after the step's state was recorded and before the
+backend resets those envs; a finished env's last full window is kept for the current iteration, and its
+counter restarts.
+
+At the end of each PPO iteration ``end_iteration(it)`` gathers that iteration's windows (every env with a
+full window, plus the windows of episodes that ended during the iteration) as the "latest" candidates,
+and offers them to a bounded reservoir of everything seen ("full_process").  ``sample_pairs`` draws
+pairs of distinct segments from either source and returns a ``PairSet`` (see ``lapp_cli.pairs``).
+
+Torch tensors or numpy arrays go in, float32 numpy comes out; torch is never imported here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from lapp_cli.pairs import PairSet
+
+if TYPE_CHECKING:
+    from lapp_cli.spec.models import TaskSpec
+
+Source = Literal["latest", "full_process"]
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    """A float32 numpy copy of a torch tensor (any device) or array-like."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float32)
+
+
+def done_ids(done: Any) -> np.ndarray:
+    """Env ids from a bool mask or an id list (torch or numpy)."""
+    if hasattr(done, "detach"):
+        done = done.detach().cpu().numpy()
+    d = np.asarray(done)
+    return np.flatnonzero(d) if d.dtype == np.bool_ else d.astype(np.int64).ravel()
+
+
+def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+
+
+def capture_names(spec: TaskSpec) -> list[str]:
+    """State variables to record for a task: what the LLM sees, the predictor's inputs, what the scripted
+    teacher's metrics read, and the action when the predictor uses it."""
+    from lapp_cli.metrics import METRICS
+
+    names: list[str] = [v.name for v in spec.state.llm] + list(spec.state.predictor)
+    for crit in spec.teacher.criteria:
+        for metric in (crit.metric, crit.gate):
+            if metric is not None:
+                names += list(METRICS.get(metric).requires)
+    if spec.state.predictor_include_action:
+        names.append("actions")
+    return list(dict.fromkeys(names))
+
+
+class SegmentBuffer:
+    """Rolling capture of ``names`` for ``num_envs`` envs over the last ``segment_length`` steps."""
+
+    def __init__(self, names: Sequence[str], num_envs: int, segment_length: int, *, dt: float,
+                 pool_size: int = 20000, seed: int = 0, meta: Mapping[str, Any] | None = None) -> None:
+        if segment_length < 1 or num_envs < 1:
+            raise ValueError("segment_length and num_envs must be positive")
+        self.names = list(dict.fromkeys(names))
+        self.num_envs, self.T, self.dt = num_envs, segment_length, dt
+        self.pool_size = pool_size
+        self.meta = {"dt": dt, **dict(meta or {})}
+        self.rng = np.random.default_rng(seed)
+        self.next_pair_id = 0
+        self._ring: dict[str, np.ndarray] = {}
+        self._pos = 0  # next ring slot to write
+        self._count = np.zeros(num_envs, dtype=np.int64)  # steps recorded since each env's reset
+        self._finished: list[dict[str, np.ndarray]] = []  # windows of episodes ended this iteration
+        self._finished_n = 0
+        self.latest: dict[str, np.ndarray] = {}
+        self.latest_iteration = -1
+        self._pool: dict[str, np.ndarray] = {}
+        self._pool_iteration = np.zeros(0, dtype=np.int64)
+        self._pool_n = 0
+        self.seen = 0  # segments ever offered to the pool
+
+    # --- capture -------------------------------------------------------------------------------
+
+    def record(self, state: Mapping[str, Any], actions: Any | None = None,
+               extra: Mapping[str, Any] | None = None) -> None:
+        """Store one policy step of every env. ``actions`` is stored as ``actions``; ``extra`` holds
+        further named arrays (e.g. the policy observation) of shape (num_envs, ...)."""
+        values = dict(state)
+        if actions is not None:
+            values["actions"] = actions
+        values.update(extra or {})
+        for name in self.names:
+            if name not in values:
+                raise KeyError(f"segment capture needs {name!r}, which the state does not hold "
+                               f"(have: {', '.join(sorted(values))})")
+            arr = to_numpy(values[name])
+            if arr.ndim == 1:
+                arr = arr[:, None]
+            if arr.shape[0] != self.num_envs:
+                raise ValueError(f"{name!r} has {arr.shape[0]} envs, expected {self.num_envs}")
+            ring = self._ring.get(name)
+            if ring is None:
+                ring = self._ring[name] = np.zeros((self.num_envs, self.T, *arr.shape[1:]), dtype=np.float32)
+            ring[:, self._pos] = arr
+        self._pos = (self._pos + 1) % self.T
+        self._count += 1
+
+    def ready(self) -> np.ndarray:
+        """Boolean (num_envs,): envs whose current episode holds a full window."""
+        return self._count >= self.T
+
+    def windows(self, env_ids: Iterable[int] | np.ndarray) -> dict[str, np.ndarray]:
+        """The last T recorded steps of ``env_ids``, oldest first: name -> (k, T, *shape)."""
+        ids = np.asarray(list(env_ids) if not isinstance(env_ids, np.ndarray) else env_ids, dtype=np.int64)
+        order = (self._pos + np.arange(self.T)) % self.T
+        return {name: ring[ids][:, order] for name, ring in self._ring.items()}
+
+    def end_episodes(self, done: Any) -> None:
+        """Envs in ``done`` (a bool mask or env ids) finished an episode with the step just recorded."""
+        ids = done_ids(done)
+        if ids.size == 0:
+            return
+        full = ids[self._count[ids] >= self.T]
+        if full.size:
+            self._finished.append(self.windows(full))
+            self._finished_n += full.size
+            if self._finished_n > 4 * self.num_envs:  # end_iteration not called for long: stay bounded
+                merged = _concat(self._finished)
+                keep = self.rng.choice(self._finished_n, size=2 * self.num_envs, replace=False)
+                self._finished = [{k: v[keep] for k, v in merged.items()}]
+                self._finished_n = 2 * self.num_envs
+        self._count[ids] = 0
+
+    # --- per iteration -------------------------------------------------------------------------
+
+    def end_iteration(self, iteration: int) -> int:
+        """Close iteration ``iteration``: its windows become the "latest" candidates and are offered to the
+        pool. Returns how many candidates there are."""
+        ready = np.flatnonzero(self.ready())
+        parts = ([self.windows(ready)] if ready.size else []) + self._finished
+        self._finished, self._finished_n = [], 0
+        self.latest, self.latest_iteration = (_concat(parts) if parts else {}), iteration
+        if parts:
+            self._offer_to_pool(self.latest, iteration)
+        return self.latest_count
+
+    def _offer_to_pool(self, segs: dict[str, np.ndarray], iteration: int) -> None:
+        """Reservoir sampling (algorithm R, vectorised): every segment seen is equally likely to be kept."""
+        n = next(iter(segs.values())).shape[0]
+        if not self._pool:
+            self._pool = {k: np.zeros((self.pool_size, *v.shape[1:]), dtype=np.float32) for k, v in segs.items()}
+            self._pool_iteration = np.zeros(self.pool_size, dtype=np.int64)
+        fill = min(n, self.pool_size - self._pool_n)  # free slots first
+        src = np.arange(fill)
+        dst = np.arange(self._pool_n, self._pool_n + fill)
+        # then item number s (1-based over everything seen) replaces a random slot with chance size/s
+        seen = self.seen + np.arange(fill + 1, n + 1)
+        slots = np.floor(self.rng.random(n - fill) * seen).astype(np.int64)
+        hit = slots < self.pool_size
+        rest_src, rest_dst = np.arange(fill, n)[hit], slots[hit]
+        # a slot hit twice in this batch keeps the later item, as the one-at-a-time algorithm would
+        _, last = np.unique(rest_dst[::-1], return_index=True)
+        rest_src, rest_dst = rest_src[::-1][last], rest_dst[::-1][last]
+        src, dst = np.concatenate([src, rest_src]), np.concatenate([dst, rest_dst])
+        for name, arr in segs.items():
+            self._pool[name][dst] = arr[src]
+        self._pool_iteration[dst] = iteration
+        self._pool_n += fill
+        self.seen += n
+
+    @property
+    def latest_count(self) -> int:
+        return next(iter(self.latest.values())).shape[0] if self.latest else 0
+
+    @property
+    def pool_count(self) -> int:
+        return self._pool_n
+
+    # --- pairs ---------------------------------------------------------------------------------
+
+    def sample_pairs(self, num_pairs: int, source: Source = "latest", iteration: int | None = None) -> PairSet:
+        """``num_pairs`` pairs of two distinct segments from ``source``. With fewer than 2·num_pairs
+        candidates a segment may appear in several pairs, never twice in one pair; with fewer than 2
+        candidates there are no pairs (an empty PairSet)."""
+        if source == "latest":
+            segs, n = self.latest, self.latest_count
+        elif source == "full_process":
+            segs = {k: v[: self._pool_n] for k, v in self._pool.items()}
+            n = self._pool_n
+        else:
+            raise ValueError(f"unknown pair source {source!r}; expected 'latest' or 'full_process'")
+        it = self.latest_iteration if iteration is None else iteration
+        if n < 2 or num_pairs < 1:
+            empty = {name: np.zeros((0, 2, self.T, *ring.shape[2:]), dtype=np.float32)
+                     for name, ring in self._ring.items()}
+            return PairSet(empty, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                           np.zeros(0, dtype=np.float32), np.zeros((0, 4), dtype=np.int32), self._meta(source))
+        if 2 * num_pairs <= n:
+            chosen = self.rng.choice(n, size=2 * num_pairs, replace=False).reshape(num_pairs, 2)
+        else:
+            chosen = np.stack([self.rng.choice(n, size=2, replace=False) for _ in range(num_pairs)])
+        pairs = {name: arr[chosen] for name, arr in segs.items()}
+        ids = np.arange(self.next_pair_id, self.next_pair_id + num_pairs, dtype=np.int64)
+        self.next_pair_id += num_pairs
+        return PairSet.new(pairs, ids, it, self._meta(source))
+
+    def _meta(self, source: str) -> dict[str, Any]:
+        return {**self.meta, "segment_length": self.T, "source": source}
+
+
+def buffer_for(spec: TaskSpec, num_envs: int | None = None, extra_names: Sequence[str] = ()) -> SegmentBuffer:
+    """A SegmentBuffer set up from a task spec."""
+    return SegmentBuffer(capture_names(spec) + list(extra_names), num_envs or spec.sim.num_envs,
+                         spec.prompt.segment_length, dt=spec.sim.policy_dt, pool_size=spec.prompt.pool_size,
+                         seed=spec.sim.seed, meta={"task": spec.task.name})
