@@ -1,0 +1,128 @@
+"""Predictor inputs: named state arrays -> one feature vector per step.
+
+One function serves both sides: training (pair files, arrays (P, 2, T, *shape)) and inference (live state,
+(num_envs, *shape), or history windows (num_envs, L, *shape)).  Only the trailing ``*shape`` of each
+variable is flattened, so any leading axes pass through.  Works on numpy arrays and torch tensors alike.
+
+Order of the features: the ``state.predictor`` variables (each restricted to ``predictor_components``
+where given), then the policy observation terms (scaled, never noised) if ``predictor_include_obs``, then
+the action if ``predictor_include_action``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from lapp_cli.state import describe
+
+if TYPE_CHECKING:
+    from lapp_cli.spec.models import ObservationSpec, StateSpec
+
+ACTION_VARIABLE = "actions"
+
+
+@dataclass(frozen=True)
+class FeatureEntry:
+    name: str  # state variable
+    components: tuple[int, ...] | None  # indices into the flattened variable; None = all
+    scale: float = 1.0
+
+    @property
+    def size(self) -> int:
+        return len(self.components) if self.components is not None else describe(self.name).size
+
+
+@dataclass(frozen=True)
+class FeatureLayout:
+    entries: tuple[FeatureEntry, ...]
+
+    @classmethod
+    def from_spec(cls, state: StateSpec, observation: ObservationSpec | None = None) -> FeatureLayout:
+        entries: list[FeatureEntry] = []
+        for name in state.predictor:
+            var = describe(name)
+            picked = state.predictor_components.get(name)
+            if picked is not None:
+                bad = [i for i in picked if not 0 <= i < var.size]
+                if bad or not picked:
+                    raise ValueError(f"predictor_components[{name!r}] = {picked}: indices must lie in "
+                                     f"0..{var.size - 1} and not be empty")
+            entries.append(FeatureEntry(name, None if picked is None else tuple(picked)))
+        unused = set(state.predictor_components) - set(state.predictor)
+        if unused:
+            raise ValueError(f"predictor_components names {sorted(unused)}, which are not in state.predictor")
+        if state.predictor_include_obs:
+            if observation is None:
+                raise ValueError("predictor_include_obs is set: pass the observation spec")
+            entries += [FeatureEntry(t.name, None, float(t.scale)) for t in observation.policy]
+        if state.predictor_include_action:
+            describe(ACTION_VARIABLE)
+            entries.append(FeatureEntry(ACTION_VARIABLE, None))
+        if not entries:
+            raise ValueError("the predictor has no inputs: state.predictor is empty")
+        return cls(tuple(entries))
+
+    @property
+    def dim(self) -> int:
+        return sum(e.size for e in self.entries)
+
+    @property
+    def variables(self) -> list[str]:
+        """The state variables a segment or history buffer must hold for these features."""
+        return list(dict.fromkeys(e.name for e in self.entries))
+
+    def names(self) -> list[str]:
+        """One readable name per feature column, e.g. ``base_lin_vel.x``."""
+        out = []
+        for e in self.entries:
+            var = describe(e.name)
+            idx = e.components if e.components is not None else range(var.size)
+            labels = var.labels if len(var.labels) == var.size else tuple(str(i) for i in range(var.size))
+            out += [f"{e.name}.{labels[i]}" if var.size > 1 else e.name for i in idx]
+        return out
+
+    def assemble(self, arrays: Mapping[str, Any]) -> Any:
+        """Features (..., dim) from arrays ``name -> (..., *shape)``; numpy in, numpy out; torch in, torch out."""
+        missing = [n for n in self.variables if n not in arrays]
+        if missing:
+            raise KeyError(f"predictor inputs missing from the data: {missing} (have: {sorted(arrays)})")
+        parts = []
+        for e in self.entries:
+            var = describe(e.name)
+            x = arrays[e.name]
+            nd = len(var.shape)
+            if tuple(x.shape[x.ndim - nd:]) != var.shape:
+                raise ValueError(f"{e.name!r} has trailing shape {tuple(x.shape[x.ndim - nd:])}, "
+                                 f"expected {var.shape}")
+            x = x.reshape(*x.shape[:x.ndim - nd], var.size)
+            if e.components is not None:
+                x = x[..., list(e.components)]
+            parts.append(x * e.scale if e.scale != 1.0 else x)
+        return _concat(parts)
+
+    def to_json(self) -> list[dict[str, Any]]:
+        return [{"name": e.name, "components": None if e.components is None else list(e.components),
+                 "scale": e.scale} for e in self.entries]
+
+    @classmethod
+    def from_json(cls, data: Sequence[Mapping[str, Any]]) -> FeatureLayout:
+        return cls(tuple(FeatureEntry(d["name"], None if d["components"] is None else tuple(d["components"]),
+                                      float(d["scale"])) for d in data))
+
+
+def _concat(parts: list[Any]) -> Any:
+    if hasattr(parts[0], "detach"):  # torch tensors
+        import torch
+
+        return torch.cat([p.to(torch.float32) for p in parts], dim=-1)
+    import numpy as np
+
+    return np.concatenate([np.asarray(p, dtype=np.float32) for p in parts], axis=-1)
+
+
+def assemble_features(arrays: Mapping[str, Any], state: StateSpec,
+                      observation: ObservationSpec | None = None) -> Any:
+    """Shortcut: ``FeatureLayout.from_spec(state, observation).assemble(arrays)``."""
+    return FeatureLayout.from_spec(state, observation).assemble(arrays)

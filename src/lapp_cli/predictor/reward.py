@@ -1,0 +1,168 @@
+"""The preference reward r_p used inside the rollout: the mean of the kept ensemble members.
+
+Inputs are raw feature vectors (``FeatureLayout.assemble``); normalisation is part of the model.  Padding
+(before an episode's first step, or a segment's) is a zero *normalised* input, i.e. an average state.
+
+Rollout use, one token per step (recommended)::
+
+    stream = reward.stream(num_envs)
+    r_p = stream.step(reward.features(state))   # after env.step, on the state it produced
+    stream.reset(done_ids)                       # after those envs were reset
+
+or, with a history buffer kept elsewhere, ``reward(window)`` on (num_envs, seq_len, dim) windows.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import pickle
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lapp_cli.io import atomic_write, atomic_write_text
+from lapp_cli.predictor.features import FeatureLayout
+from lapp_cli.predictor.networks import NetConfig, Params, TokenStream, step_rewards, window_rewards
+from lapp_cli.predictor.report import FitReport
+
+WEIGHTS_FILE = "weights.pt"
+CONFIG_FILE = "predictor.json"
+FORMAT = "lapp-predictor"
+VERSION = 1
+
+
+class PreferenceReward:
+    def __init__(self, config: NetConfig, params: Params, mean: Tensor, std: Tensor,
+                 layout: FeatureLayout | None = None, report: FitReport | None = None) -> None:
+        self.config = config
+        self.params = {k: v.detach() for k, v in params.items()}
+        self.mean, self.std = mean.detach().float(), std.detach().float()
+        if self.mean.shape != (config.input_dim,) or self.std.shape != (config.input_dim,):
+            raise ValueError(f"normalisation must have {config.input_dim} entries")
+        if layout is not None and layout.dim != config.input_dim:
+            raise ValueError(f"feature layout has {layout.dim} columns, the network takes {config.input_dim}")
+        self.layout = layout
+        self.report = report
+
+    # ------------------------------------------------------------ facts
+    @property
+    def seq_len(self) -> int:
+        """History steps one reward sees (1 for Markovian models)."""
+        return self.config.context
+
+    @property
+    def input_dim(self) -> int:
+        return self.config.input_dim
+
+    @property
+    def num_members(self) -> int:
+        return next(iter(self.params.values())).shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.mean.device
+
+    def to(self, device: str | torch.device) -> PreferenceReward:
+        return PreferenceReward(self.config, {k: v.to(device) for k, v in self.params.items()},
+                                self.mean.to(device), self.std.to(device), self.layout, self.report)
+
+    # ------------------------------------------------------------ evaluation
+    def normalise(self, x: Tensor) -> Tensor:
+        return (x.to(self.device, torch.float32) - self.mean) / self.std
+
+    def features(self, arrays: Mapping[str, Any]) -> Any:
+        """Raw features from named state arrays, with the layout the model was fitted on."""
+        if self.layout is None:
+            raise ValueError("this model was built without a feature layout; assemble features yourself")
+        return self.layout.assemble(arrays)
+
+    @torch.no_grad()
+    def __call__(self, window: Tensor, valid_steps: Tensor | None = None) -> Tensor:
+        """r_p (num_envs,) of the last step of each window (num_envs, S, dim), raw features.
+
+        ``valid_steps`` (num_envs,): how many of the last steps are real; earlier ones count as padding
+        (episode start).  S < seq_len is padded in front; S > seq_len uses the last seq_len steps.
+        """
+        x = self.normalise(window)
+        if valid_steps is not None:
+            keep = torch.arange(x.shape[1], device=x.device)[None, :] >= x.shape[1] - valid_steps[:, None]
+            x = torch.where(keep.unsqueeze(-1), x, torch.zeros((), device=x.device))
+        xs = x.unsqueeze(0).expand(self.num_members, *x.shape)
+        return window_rewards(self.params, self.config, xs).mean(0)
+
+    @torch.no_grad()
+    def member_segment_rewards(self, features: Tensor | np.ndarray) -> Tensor:
+        """Per-member step rewards (C, B, T) of segments (B, T, dim), zero-padded at their start."""
+        x = self.normalise(torch.as_tensor(features))
+        return step_rewards(self.params, self.config, x.unsqueeze(0).expand(self.num_members, *x.shape))
+
+    def segment_rewards(self, features: Tensor | np.ndarray) -> Tensor:
+        """Ensemble step rewards (B, T) of segments (B, T, dim) in one banded pass each."""
+        return self.member_segment_rewards(features).mean(0)
+
+    def stream(self, num_envs: int) -> RewardStream:
+        return RewardStream(self, num_envs)
+
+    # ------------------------------------------------------------ files
+    def save(self, directory: str | Path) -> Path:
+        """Write ``weights.pt`` (members, normalisation and the metadata: one atomic file, what ``load``
+        reads) and ``predictor.json`` (the same metadata, for people and tools)."""
+        directory = Path(directory)
+        meta = json.dumps({"format": FORMAT, "version": VERSION, "config": self.config.to_json(),
+                           "layout": None if self.layout is None else self.layout.to_json(),
+                           "report": None if self.report is None else self.report.to_json()}, indent=1)
+        payload: dict[str, Any] = {f"param.{k}": v.cpu().contiguous() for k, v in self.params.items()}
+        payload |= {"norm.mean": self.mean.cpu(), "norm.std": self.std.cpu(), "meta": meta}
+
+        def write(fh: Any) -> None:
+            buf = io.BytesIO()
+            torch.save(payload, buf)
+            fh.write(buf.getvalue())
+
+        atomic_write(directory / WEIGHTS_FILE, write)
+        atomic_write_text(directory / CONFIG_FILE, meta)
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> PreferenceReward:
+        directory = Path(directory)
+        try:
+            payload = torch.load(directory / WEIGHTS_FILE, map_location=device, weights_only=True)
+            meta = json.loads(payload["meta"])
+        except (OSError, KeyError, TypeError, json.JSONDecodeError, RuntimeError, pickle.UnpicklingError,
+                EOFError) as exc:
+            raise ValueError(f"{directory}: cannot read predictor ({exc})") from None
+        if meta.get("format") != FORMAT or meta.get("version", 0) > VERSION:
+            raise ValueError(f"{directory}: not a {FORMAT} v{VERSION} directory")
+        params = {k[6:]: v for k, v in payload.items() if k.startswith("param.")}
+        layout = None if meta["layout"] is None else FeatureLayout.from_json(meta["layout"])
+        report = None if meta["report"] is None else FitReport.from_json(meta["report"])
+        return cls(NetConfig.from_json(meta["config"]), params, payload["norm.mean"], payload["norm.std"],
+                   layout, report)
+
+
+class RewardStream:
+    """Rollout helper: feed each step's raw features once; keeps per-env attention caches."""
+
+    def __init__(self, reward: PreferenceReward, num_envs: int) -> None:
+        self.reward = reward
+        self.num_envs = num_envs
+        self._tokens = TokenStream(reward.params, reward.config, num_envs)
+
+    @torch.no_grad()
+    def step(self, features: Tensor) -> Tensor:
+        """r_p (num_envs,) of this step; ``features`` (num_envs, dim), raw."""
+        if features.shape != (self.num_envs, self.reward.input_dim):
+            raise ValueError(f"expected features ({self.num_envs}, {self.reward.input_dim}), "
+                             f"got {tuple(features.shape)}")
+        return self._tokens.step(self.reward.normalise(features)).mean(0)
+
+    @torch.no_grad()
+    def reset(self, ids: Tensor | None = None) -> None:
+        """Envs ``ids`` (all when None) start a new episode: their history becomes padding."""
+        self._tokens.reset(ids)

@@ -1,0 +1,227 @@
+"""Predictor networks and inference: windows, streaming, save/load, features, presets, `lapp fit`."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from rich.console import Console
+
+from lapp_cli.predictor import FeatureLayout, NetConfig, PreferenceReward, apply_preset
+from lapp_cli.predictor.fit_command import run_fit
+from lapp_cli.predictor.fitting import fit_ensemble, preference_loss
+from lapp_cli.predictor.networks import init_params, step_rewards
+from lapp_cli.predictor.synthetic import labelled_pairs
+from lapp_cli.spec.models import ObservationSpec, ObsTerm, PreferenceSpec, StateSpec, TaskInfo, TaskSpec
+
+torch.set_num_threads(1)
+
+
+def random_reward(seq_len: int, layers: int, dim: int = 5, members: int = 2, kind: str = "transformer",
+                  seed: int = 0) -> PreferenceReward:
+    cfg = NetConfig(kind, dim, seq_len, layers, 16, 4, (12, 12))
+    params = init_params(cfg, [torch.Generator().manual_seed(seed + i) for i in range(members)])
+    # larger weights than the init so that every block visibly matters
+    params = {k: v * 8 if k.endswith(".w") and "ln" not in k else v for k, v in params.items()}
+    gen = torch.Generator().manual_seed(seed + 99)
+    return PreferenceReward(cfg, params, torch.randn(dim, generator=gen), torch.rand(dim, generator=gen) + 0.5)
+
+
+def naive_window_reward(r: PreferenceReward, window: torch.Tensor) -> torch.Tensor:
+    """Independent reference: one window (L, D) of normalised inputs, evaluated on its own, position by
+    position with explicit loops; every block's band truncated at the window's left edge."""
+    cfg, L = r.config, window.shape[0]
+    e, heads = cfg.embed_dim, cfg.heads
+    hd = e // heads
+
+    def ln(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
+        y = (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-5)
+        return y * r.params[f"{name}.w"][m, 0] + r.params[f"{name}.b"][m, 0]
+
+    def lin(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
+        return x @ r.params[f"{name}.w"][m] + r.params[f"{name}.b"][m, 0]
+
+    def rot(v: torch.Tensor, pos: int) -> torch.Tensor:  # rotary: pair (i, i + hd/2) as a complex number
+        half = hd // 2
+        ang = pos * 10000.0 ** (-2 * torch.arange(half, dtype=torch.float64) / hd)
+        z = torch.complex(v[:half].double(), v[half:].double()) * torch.exp(1j * ang)
+        return torch.cat([z.real, z.imag]).float()
+
+    out = []
+    for m in range(r.num_members):
+        h = lin(window, "embed", m)
+        for k, lb in enumerate(cfg.lookbacks):
+            q, key, v = lin(ln(h, f"{k}.ln1", m), f"{k}.qkv", m).split(e, dim=-1)
+            att = torch.zeros(L, e)
+            for i in range(L):
+                js = list(range(max(0, i - lb), i + 1))
+                for hh in range(heads):
+                    sl = slice(hh * hd, (hh + 1) * hd)
+                    s = torch.stack([rot(q[i, sl], i) @ rot(key[j, sl], j) for j in js]) / math.sqrt(hd)
+                    att[i, sl] = (s.softmax(0)[:, None] * v[js, sl]).sum(0)
+            h = h + lin(att, f"{k}.proj", m)
+            a = ln(h, f"{k}.ln2", m)
+            h = h + lin(torch.nn.functional.gelu(lin(a, f"{k}.fc", m)), f"{k}.out", m)
+        out.append(lin(ln(h, "lnf", m), "head", m)[-1, 0])
+    return torch.stack(out).mean()
+
+
+@pytest.mark.parametrize(("seq_len", "layers"), [(8, 3), (5, 6), (8, 1)])
+def test_one_banded_pass_equals_each_window_on_its_own(seq_len: int, layers: int) -> None:
+    r = random_reward(seq_len, layers)
+    feats = torch.randn(2, 11, 5, generator=torch.Generator().manual_seed(3))
+    one_pass = r.segment_rewards(feats)
+    assert one_pass.shape == (2, 11)
+    x = r.normalise(feats)
+    for b in range(2):
+        padded = torch.cat([torch.zeros(seq_len - 1, 5), x[b]])
+        for t in range(11):
+            ref = naive_window_reward(r, padded[t:t + seq_len])
+            assert torch.allclose(one_pass[b, t], ref, atol=2e-5, rtol=1e-4), (b, t)
+
+
+def test_reward_sees_exactly_the_last_seq_len_steps() -> None:
+    # float64 and strong residual writes, so that the influence of the oldest window step (a chain through
+    # every block) stands far above rounding
+    cfg = NetConfig("transformer", 5, 8, 6, 16, 4)
+    params = {k: v.double() * ((30 if k.split(".")[-2] in ("proj", "out") else 4)
+                               if k.endswith(".w") and "ln" not in k else 1)
+              for k, v in init_params(cfg, [torch.Generator().manual_seed(0)]).items()}
+    x = torch.randn(1, 1, 20, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    base = step_rewards(params, cfg, x)[0, 0, 15]
+    for back in range(10):
+        moved = x.clone()
+        moved[0, 0, 15 - back] += 3.0
+        change = (step_rewards(params, cfg, moved)[0, 0, 15] - base).abs()
+        assert change > 1e-12 if back < 8 else change == 0, back
+
+
+@pytest.mark.parametrize(("seq_len", "layers", "kind"), [(8, 6, "transformer"), (6, 2, "transformer"),
+                                                         (1, 2, "transformer"), (1, 2, "mlp")])
+def test_stream_and_windows_match_the_segment_pass(seq_len: int, layers: int, kind: str) -> None:
+    r = random_reward(seq_len, layers, kind=kind)
+    n, steps = 3, 14
+    feats = torch.randn(n, steps, 5, generator=torch.Generator().manual_seed(5))
+    starts = {0: [0], 1: [0, 6], 2: [0, 3, 4]}  # episode starts per env (resets before these steps)
+    stream = r.stream(n)
+    streamed = []
+    for t in range(steps):
+        reset = torch.tensor([e for e, s in starts.items() if t in s[1:]], dtype=torch.long)
+        if len(reset):
+            stream.reset(reset)
+        streamed.append(stream.step(feats[:, t]))
+    streamed_t = torch.stack(streamed, 1)
+    for env, s in starts.items():
+        for a, b in zip(s, [*s[1:], steps], strict=True):
+            episode = r.segment_rewards(feats[env:env + 1, a:b])[0]
+            assert torch.allclose(streamed_t[env, a:b], episode, atol=1e-5), (env, a)
+            for t in range(a, b):  # a history window with its padding marked
+                lo = max(0, t - seq_len + 1)
+                window = torch.zeros(1, seq_len, 5)
+                window[0, seq_len - (t + 1 - lo):] = feats[env, lo:t + 1]
+                valid = torch.tensor([min(t - a + 1, seq_len)])
+                assert torch.allclose(r(window, valid)[0], episode[t - a], atol=1e-5)
+
+
+def test_markovian_models_take_one_step() -> None:
+    for r in (random_reward(1, 3), random_reward(8, 3, kind="mlp")):
+        assert r.seq_len == 1 and set(r.config.lookbacks) <= {0}
+        feats = torch.randn(4, 6, 5)
+        per_step = torch.stack([r(feats[:, t:t + 1]) for t in range(6)], 1)
+        assert torch.allclose(per_step, r.segment_rewards(feats), atol=1e-6)
+
+
+def test_save_load_gives_bit_identical_outputs(tmp_path) -> None:
+    pairs = labelled_pairs(40, steps=10, kind="touchdowns", seed=2)
+    layout = FeatureLayout.from_spec(StateSpec())
+    spec = PreferenceSpec(seq_len=4, layers=2, embed_dim=16, heads=4, ensemble_size=3, keep=2, n_min=1,
+                          n_max=3, batch_size=16)
+    reward, report = fit_ensemble(layout.assemble(pairs.segments), pairs.label, spec, layout=layout)
+    loaded = PreferenceReward.load(reward.save(tmp_path / "pred"))
+    feats = torch.as_tensor(layout.assemble(pairs.segments)[:, 0])
+    assert torch.equal(loaded.segment_rewards(feats), reward.segment_rewards(feats))
+    assert torch.equal(loaded(feats[:, -4:]), reward(feats[:, -4:]))
+    s1, s2 = reward.stream(len(feats)), loaded.stream(len(feats))
+    for t in range(feats.shape[1]):
+        assert torch.equal(s1.step(feats[:, t]), s2.step(feats[:, t]))
+    assert loaded.report == report and loaded.layout == layout and loaded.config == reward.config
+    assert loaded.num_members == 2
+    (tmp_path / "pred" / "weights.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="cannot read predictor"):
+        PreferenceReward.load(tmp_path / "pred")
+
+
+def test_features_from_named_state() -> None:
+    layout = FeatureLayout.from_spec(StateSpec())
+    assert layout.dim == 15  # command x, lin vel 3, ang vel 3, height, rpy 3, contacts 4
+    assert layout.names()[:3] == ["command.vx", "base_lin_vel.x", "base_lin_vel.y"]
+    seg = labelled_pairs(3, steps=5, seed=1).segments
+    feats = layout.assemble(seg)
+    assert feats.shape == (3, 2, 5, 15) and feats.dtype == np.float32
+    np.testing.assert_array_equal(feats[..., 0], seg["command"][..., 0])
+    np.testing.assert_array_equal(feats[..., 11:], seg["feet_contacts"])
+    live = {k: torch.as_tensor(v[:, 0, -1]) for k, v in seg.items()}  # (num_envs, *shape)
+    assert torch.equal(layout.assemble(live), torch.as_tensor(feats[:, 0, -1]))
+
+    obs = ObservationSpec(policy=[ObsTerm(name="base_ang_vel", scale=0.25), ObsTerm(name="feet_contact_forces")])
+    full = FeatureLayout.from_spec(StateSpec(predictor=["base_height"], predictor_components={},
+                                             predictor_include_obs=True, predictor_include_action=True), obs)
+    assert full.dim == 1 + 3 + 12 + 12 and full.variables[-1] == "actions"
+    arrays = {"base_height": np.ones((2, 1)), "base_ang_vel": np.full((2, 3), 4.0),
+              "feet_contact_forces": np.arange(24.0).reshape(2, 4, 3), "actions": np.zeros((2, 12))}
+    out = full.assemble(arrays)
+    np.testing.assert_array_equal(out[:, 1:4], 1.0)
+    np.testing.assert_array_equal(out[1, 4:16], np.arange(12.0, 24.0))
+    with pytest.raises(KeyError, match="actions"):
+        full.assemble({k: v for k, v in arrays.items() if k != "actions"})
+    with pytest.raises(ValueError, match="indices"):
+        FeatureLayout.from_spec(StateSpec(predictor_components={"command": [3]}))
+    with pytest.raises(ValueError, match="observation spec"):
+        FeatureLayout.from_spec(StateSpec(predictor_include_obs=True))
+
+
+def test_presets() -> None:
+    paper = apply_preset(PreferenceSpec(seq_len=8), "paper")
+    assert (paper.layers, paper.embed_dim, paper.heads, paper.seq_len) == (6, 128, 8, 8)
+    cpu = apply_preset(PreferenceSpec(), "cpu")
+    assert cpu.layers * cpu.embed_dim < paper.layers * paper.embed_dim
+    with pytest.raises(KeyError, match="cpu"):
+        apply_preset(PreferenceSpec(), "huge")
+
+
+def test_noisy_bradley_terry_loss() -> None:
+    d = torch.tensor([[[3.0, 0.0], [0.0, 3.0], [1.0, 1.0], [50.0, -50.0]]])
+    y = torch.tensor([[0.0, 0.0, 0.5, 1.0]])
+    plain = torch.nn.functional.binary_cross_entropy_with_logits(d[..., 1] - d[..., 0], y)
+    assert torch.allclose(preference_loss(d, y, 0.0), plain)
+    noisy = preference_loss(d[:, 3:], y[:, 3:], 0.15)  # confidently wrong: bounded by the noise floor
+    assert torch.allclose(noisy, torch.tensor(-math.log(0.075)), atol=1e-4)
+    tie = torch.zeros(1, 1, 2, requires_grad=True)
+    preference_loss(tie, torch.tensor([[0.5]]), 0.15).sum().backward()
+    assert tie.grad.abs().max() < 1e-7  # a tie is best explained by equal returns
+
+
+def test_fit_command_trains_saves_and_prints(tmp_path) -> None:
+    labels = labelled_pairs(60, steps=8, kind="markovian", seed=3)
+    labels.label[:5] = np.nan  # dropped pairs
+    labels.save(tmp_path / "labels.npz")
+    spec = TaskSpec(task=TaskInfo(name="fit-test"),
+                    preference=PreferenceSpec(layers=1, embed_dim=16, heads=2, ensemble_size=3, keep=2,
+                                              n_min=1, n_max=4, batch_size=32))
+    console = Console(record=True, width=120)
+    report = run_fit(spec, tmp_path / "labels.npz", None, console)
+    text = console.export_text()
+    assert "val loss" in text and "validation accuracy of the kept ensemble" in text
+    assert report.n_train + report.n_val == 55 and sum(m.kept for m in report.members) == 2
+    loaded = PreferenceReward.load(tmp_path / "labels.predictor")
+    assert loaded.report.kept == report.kept and loaded.layout.dim == 15
+
+
+def test_fit_command_imports_without_torch() -> None:
+    code = "import sys, lapp_cli.predictor.fit_command, lapp_cli.predictor; assert 'torch' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
