@@ -1,0 +1,125 @@
+"""A task's environment: simulator backend + policy observation + env reward, from one TaskSpec.
+
+Per policy step (the order matters):
+1. the backend steps physics and refreshes the named state (finished envs are flagged, not yet reset);
+2. the env reward is computed on that state, and every listener sees it (segment capture, the preference
+   reward's history windows) — so the last step of an episode is rewarded and recorded as it happened;
+3. finished envs are reset, listeners are told which, and the observation is built from the new state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
+
+from lapp_cli.observations import ObservationBuilder
+from lapp_cli.rewards.compose import RewardComposer
+
+if TYPE_CHECKING:
+    from torch import Tensor
+
+    from lapp_cli.spec.models import TaskSpec
+
+
+class StepListener(Protocol):
+    def on_step(self, state: dict[str, Tensor], dones: Tensor) -> None: ...
+
+    def on_reset(self, ids: Tensor) -> None: ...
+
+
+@dataclass
+class EnvStep:
+    obs: Tensor
+    critic_obs: Tensor
+    reward: Tensor  # env reward r_E (num_envs,)
+    terminated: Tensor
+    time_outs: Tensor
+    log: dict[str, Any] = field(default_factory=dict)  # finished-episode sums, counters
+
+    @property
+    def dones(self) -> Tensor:
+        return self.terminated | self.time_outs
+
+
+class TaskEnv:
+    def __init__(self, spec: TaskSpec, device: str = "cpu", obs_noise: bool = True,
+                 backend_factory: Callable[..., Any] | None = None) -> None:
+        import torch
+
+        from backends import load_backend_class
+
+        self.spec = spec
+        factory = backend_factory or load_backend_class(spec.sim.backend)
+        self.backend = factory(spec.sim, device="cpu")
+        self.device = device
+        self.num_envs: int = self.backend.num_envs
+        self.num_actions: int = self.backend.num_actions
+        self.dt: float = self.backend.dt
+        self.max_episode_length = round(spec.sim.episode_length_s / self.dt)
+        generator = torch.Generator().manual_seed(spec.sim.seed + 7)
+        self.obs_builder = ObservationBuilder(spec.observation.policy, generator)
+        self.critic_builder = (ObservationBuilder(spec.observation.critic, generator)
+                               if spec.observation.critic else self.obs_builder)
+        self.obs_noise = obs_noise
+        self.reward = RewardComposer(spec.reward, self.dt)
+        self.listeners: list[StepListener] = []
+        self.episode_length = torch.zeros(self.num_envs, dtype=torch.long)
+        self.nan_resets = 0
+        self.backend.reset()
+        self._obs = self.obs_builder(self.state, noise=self.obs_noise)
+        self._critic_obs = self._build_critic()
+
+    @property
+    def state(self) -> dict[str, Tensor]:
+        return self.backend.state
+
+    def _build_critic(self) -> Tensor:
+        if self.critic_builder is self.obs_builder:
+            return self._obs
+        return self.critic_builder(self.state, noise=False)
+
+    def observations(self) -> tuple[Tensor, Tensor]:
+        return self._obs, self._critic_obs
+
+    def reset_all(self) -> tuple[Tensor, Tensor]:
+        import torch
+
+        ids = torch.arange(self.num_envs)
+        self.backend.reset(ids)
+        self.episode_length.zero_()
+        self.reward.episode_sums_and_reset(ids)
+        for listener in self.listeners:
+            listener.on_reset(ids)
+        self._obs = self.obs_builder(self.state, noise=self.obs_noise)
+        self._critic_obs = self._build_critic()
+        return self._obs, self._critic_obs
+
+    def step(self, actions: Tensor) -> EnvStep:
+        result = self.backend.step(actions.to("cpu"))
+        reward, _ = self.reward(self.state)
+        dones = result.terminated | result.time_outs
+        for listener in self.listeners:
+            listener.on_step(self.state, dones)
+        self.episode_length += 1
+        log: dict[str, Any] = {}
+        nan = int(result.info.get("nan_resets", 0))
+        self.nan_resets += nan
+        ids = dones.nonzero().flatten()
+        if len(ids):
+            for name, value in self.reward.episode_sums_and_reset(ids, per_second=True).items():
+                log[f"/reward/{name}"] = value.mean()
+            log["/episode/length_s"] = self.episode_length[ids].float().mean() * self.dt
+            log["/episode/fall_rate"] = result.terminated[ids].float().mean()
+            self.episode_length[ids] = 0
+            self.backend.reset(ids)
+            for listener in self.listeners:
+                listener.on_reset(ids)
+        if nan:
+            log["/sim/nan_resets"] = float(nan)
+        self._obs = self.obs_builder(self.state, noise=self.obs_noise)
+        self._critic_obs = self._build_critic()
+        return EnvStep(self._obs, self._critic_obs, reward, result.terminated, result.time_outs, log)
+
+    def close(self) -> None:
+        self.backend.close()

@@ -1,0 +1,41 @@
+"""Translate the task's ``[ppo]`` section into the train_cfg dictionary rsl_rl 5.x expects."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from lapp_cli.spec.models import PpoSpec
+
+
+def rsl_rl_config(ppo: PpoSpec, save_interval: int) -> dict[str, Any]:
+    def model(hidden: list[int], stochastic: bool) -> dict[str, Any]:
+        cfg: dict[str, Any] = {"class_name": "MLPModel", "hidden_dims": list(hidden),
+                               "activation": ppo.activation, "obs_normalization": ppo.empirical_normalization}
+        if stochastic:
+            cfg["distribution_cfg"] = {"class_name": "GaussianDistribution", "init_std": ppo.init_noise_std}
+        return cfg
+
+    return {
+        "num_steps_per_env": ppo.num_steps_per_env,
+        "save_interval": save_interval,
+        "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+        "check_for_nan": True,
+        "multi_gpu": None,
+        "actor": model(ppo.actor_hidden, stochastic=True),
+        "critic": model(ppo.critic_hidden, stochastic=False),
+        "algorithm": {
+            "class_name": "PPO",
+            "num_learning_epochs": ppo.num_learning_epochs,
+            "num_mini_batches": ppo.num_mini_batches,
+            "clip_param": ppo.clip_param,
+            "gamma": ppo.gamma,
+            "lam": ppo.lam,
+            "value_loss_coef": ppo.value_loss_coef,
+            "entropy_coef": ppo.entropy_coef,
+            "learning_rate": ppo.learning_rate,
+            "max_grad_norm": ppo.max_grad_norm,
+            "schedule": ppo.schedule,
+            "desired_kl": ppo.desired_kl,
+            "use_clipped_value_loss": True,
+        },
+    }

@@ -1,0 +1,55 @@
+"""rsl_rl's VecEnv over a TaskEnv, adding beta * r_p to the env reward when a preference reward is set."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+if TYPE_CHECKING:
+    from lapp_cli.env import TaskEnv
+
+
+class PreferenceTerm:
+    """Anything that gives r_p (num_envs,) for the step the listeners just saw."""
+
+    beta: float
+
+    def last_reward(self) -> torch.Tensor: ...
+
+
+class LappVecEnv(VecEnv):
+    def __init__(self, env: TaskEnv, preference: PreferenceTerm | None = None, device: str = "cpu") -> None:
+        self.env = env
+        self.preference = preference
+        self.num_envs = env.num_envs
+        self.num_actions = env.num_actions
+        self.max_episode_length = env.max_episode_length
+        self.episode_length_buf = env.episode_length
+        self.device = device
+        self.cfg: dict[str, Any] = {"task": env.spec.task.name}
+        self.last_env_reward = torch.zeros(self.num_envs)
+        self.last_pref_reward = torch.zeros(self.num_envs)
+
+    def _obs(self, obs: torch.Tensor, critic: torch.Tensor) -> TensorDict:
+        return TensorDict({"policy": obs.to(self.device), "critic": critic.to(self.device)},
+                          batch_size=[self.num_envs], device=self.device)
+
+    def get_observations(self) -> TensorDict:
+        return self._obs(*self.env.observations())
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        out = self.env.step(actions)
+        reward = out.reward
+        log = dict(out.log)
+        self.last_env_reward = reward
+        if self.preference is not None:
+            r_p = self.preference.last_reward()
+            self.last_pref_reward = r_p
+            reward = reward + self.preference.beta * r_p
+            log["/reward/preference_step_mean"] = r_p.mean()
+        log["/reward/env_step_mean"] = out.reward.mean()
+        extras = {"time_outs": out.time_outs.to(self.device), "log": log}
+        return (self._obs(out.obs, out.critic_obs), reward.to(self.device), out.dones.to(self.device), extras)

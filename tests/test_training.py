@@ -1,0 +1,171 @@
+"""The LAPP loop end to end on real MuJoCo, real rsl_rl PPO updates and real labellers."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lapp_cli.labels.loopback import LoopbackServer
+from lapp_cli.pairs import PairSet
+from lapp_cli.spec import load_task
+from lapp_cli.training.loop import Trainer
+from lapp_cli.training.run import _new_run
+from lapp_cli.training.rundir import RunDir
+
+from .conftest import LAPP, ROOT, TASKS
+
+# Small but real: every stage runs (initial labels, refits, FIFO turnover, PPO updates, checkpoints).
+SMALL = [
+    "sim.num_envs=16", "train.iterations=6", "train.save_interval=2",
+    "preference.initial_pairs=24", "preference.dataset_size=28", "preference.relabel_interval=2",
+    "preference.pairs_per_iteration=2", "preference.layers=1", "preference.embed_dim=16", "preference.heads=2",
+    "preference.ensemble_size=3", "preference.keep=2", "preference.n_min=2", "preference.n_max=4",
+    "preference.background=false", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]",
+    "ppo.num_steps_per_env=12", "ppo.num_mini_batches=2",
+]
+
+
+def make_trainer(tmp_path: Path, *extra: str, task: str = "plane.toml") -> Trainer:
+    spec = load_task(TASKS / task, [*SMALL, f"train.run_dir={str(tmp_path / 'runs')!r}", *extra])
+    return Trainer(spec, _new_run(spec), log=lambda _msg: None)
+
+
+def test_full_loop_with_scripted_teacher(tmp_path: Path) -> None:
+    trainer = make_trainer(tmp_path)
+    seen_models, first_ids = [], None
+
+    def watch(info: dict) -> None:
+        nonlocal first_ids
+        seen_models.append(trainer.pref_listener.model)
+        assert np.isfinite(info["env_reward"]) and np.isfinite(info["pref_reward"])
+        if first_ids is None:
+            first_ids = set(trainer.dataset.pair_id.tolist())
+
+    trainer.on_iteration = watch
+    final = trainer.train()
+    assert trainer.iteration == 5
+    # initial fit + one refit every 2 iterations
+    assert trainer.totals.refits == 1 + 3
+    assert len({id(m) for m in seen_models}) >= 3, "the refit predictor was not swapped in"
+    # FIFO turnover: capacity 28, 24 initial + 3 x 4 new pairs -> the oldest initial pairs dropped out
+    assert len(trainer.dataset) == 28
+    assert not first_ids <= set(trainer.dataset.pair_id.tolist())
+    assert trainer.dataset.pair_id.max() == 24 + 12 - 1
+    checkpoints = sorted(p.name for p in trainer.run.checkpoints.iterdir())
+    assert checkpoints == ["000002", "000004", "000006"]
+    assert trainer.run.latest_checkpoint() == final
+    for name in ("policy.pt", "predictor", "dataset.npz", "trainer.pt", "meta.json"):
+        assert (final / name).exists(), name
+    assert list(trainer.run.events.glob("events.out.tfevents.*"))
+    assert (trainer.run.path / "prompts" / "plane.md").is_file()
+
+
+@pytest.mark.parametrize("extra", [["preference.enabled=false"], ["preference.sampling=full_process"],
+                                   ["preference.predictor=mlp", "preference.mlp_hidden=[32, 32]"]],
+                         ids=["ppo_baseline", "full_process", "mlp"])
+def test_baseline_and_ablations_run(tmp_path: Path, extra: list[str]) -> None:
+    trainer = make_trainer(tmp_path, "train.iterations=3", *extra)
+    final = trainer.train()
+    assert trainer.iteration == 2
+    if "preference.enabled=false" in extra:
+        assert trainer.labeller is None and trainer.pref_listener is None
+        assert not (final / "predictor").exists() and not (final / "dataset.npz").exists()
+    else:
+        assert trainer.totals.refits >= 1 and (final / "predictor").is_dir()
+    if "preference.predictor=mlp" in extra:
+        assert trainer.pref_listener.model.config.kind == "mlp"
+
+
+def test_loop_labels_through_litellm_over_http(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    secret = "sk-loopback-secret-0123456789abcdef"
+    monkeypatch.setenv("LAPP_TEST_KEY", secret)
+    with LoopbackServer() as server:
+        trainer = make_trainer(tmp_path, "train.iterations=4", "llm.labeller=openai/test-model",
+                               f"llm.api_base={server.url!r}", "llm.api_key_env=LAPP_TEST_KEY", "llm.samples=3",
+                               f"llm.cache={str(tmp_path / 'cache')!r}")
+        trainer.train()
+        assert len(server.requests) > 0
+        assert all(auth == f"Bearer {secret}" for auth in server.authorization)
+    assert trainer.totals.pairs_labelled == 24 + 2 * 4
+    assert trainer.last_batch.agreement is not None  # scripted teacher scored beside the LLM
+    for path in [*tmp_path.rglob("*")]:
+        if path.is_file():
+            assert secret.encode() not in path.read_bytes(), path
+
+
+def _wait_for(path: Path, timeout: float) -> None:
+    end = time.time() + timeout
+    while not path.exists():
+        if time.time() > end:
+            raise AssertionError(f"{path} did not appear in {timeout} s")
+        time.sleep(0.2)
+
+
+def test_sigkill_then_resume_restores_state_and_pays_nothing_twice(tmp_path: Path) -> None:
+    runs, cache = tmp_path / "runs", tmp_path / "cache"
+    env = {**os.environ, "LAPP_TEST_KEY": "sk-loopback-test"}
+    with LoopbackServer(latency=0.05) as server:
+        args = [LAPP, "train", str(TASKS / "plane.toml"), "--run-dir", str(runs)]
+        for item in [*SMALL, "train.iterations=40", "train.save_interval=1", "llm.labeller=openai/test-model",
+                     f"llm.api_base={server.url!r}", "llm.samples=2", f"llm.cache={str(cache)!r}",
+                     "llm.api_key_env=LAPP_TEST_KEY",
+                     "preference.background=true"]:
+            args += ["--set", item]
+        proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                env=env)
+        try:
+            run_dirs = None
+            end = time.time() + 240
+            while not run_dirs and time.time() < end:
+                run_dirs = list(runs.glob("plane/*/checkpoints/000005"))
+                time.sleep(0.2)
+            assert run_dirs, proc.stderr.read() if proc.poll() is not None else "no checkpoint 5"
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        run = RunDir(run_dirs[0].parent.parent)
+        checkpoint = run.latest_checkpoint()
+        assert checkpoint is not None and int(checkpoint.name) >= 5
+        paid_before = [json.dumps(r["messages"]) for r in server.requests]
+
+        # Restore into a fresh trainer and compare with the files on disk.
+        spec = load_task(run.spec_file)
+        trainer = Trainer(spec, run, log=lambda _msg: None)
+        trainer.restore(checkpoint)
+        assert trainer.iteration + 1 == int(checkpoint.name)
+        saved = PairSet.load(checkpoint / "dataset.npz")
+        np.testing.assert_array_equal(trainer.dataset.pair_id, saved.pair_id)
+        np.testing.assert_array_equal(trainer.dataset.label, saved.label)
+        policy = torch.load(checkpoint / "policy.pt", weights_only=False)
+        opt = trainer.runner.alg.optimizer.state_dict()
+        for key, value in policy["optimizer_state_dict"]["state"].items():
+            torch.testing.assert_close(opt["state"][key]["exp_avg"], value["exp_avg"], rtol=0, atol=0)
+        for key, value in policy["actor_state_dict"].items():
+            torch.testing.assert_close(trainer.runner.alg.get_policy().state_dict()[key], value, rtol=0, atol=0)
+        from lapp_cli.predictor import PreferenceReward
+
+        x = torch.randn(8, 24, trainer.pref_listener.model.input_dim)
+        torch.testing.assert_close(trainer.pref_listener.model.segment_rewards(x),
+                                   PreferenceReward.load(checkpoint / "predictor").segment_rewards(x), rtol=0, atol=0)
+        trainer.env.close()
+
+        # Resume through the CLI and finish a few more iterations.
+        done = int(checkpoint.name) + 3
+        out = subprocess.run([LAPP, "train", "--resume", str(run.path), "--iterations", str(done)],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+        assert out.returncode == 0, out.stderr + out.stdout
+        assert f"continuing at iteration {int(checkpoint.name) + 1}" in out.stdout
+        assert run.latest_checkpoint().name == f"{done:06d}"
+        resumed = [json.dumps(r["messages"]) for r in server.requests[len(paid_before):]]
+        assert resumed, "the resumed run labelled nothing"
+        assert not set(resumed) & set(paid_before), "a paid request was sent twice"
