@@ -118,6 +118,201 @@ def tasks_validate(
         raise typer.Exit(2)
 
 
+@app.command()
+def train(
+    task: Annotated[str | None, typer.Argument(help="Task name or TOML file (not needed with --resume).")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE (TOML value).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed (sim.seed).")] = None,
+    num_envs: Annotated[int | None, typer.Option("--num-envs", help="Parallel envs (sim.num_envs).")] = None,
+    iterations: Annotated[int | None, typer.Option(help="PPO iterations (train.iterations).")] = None,
+    llm: Annotated[str | None, typer.Option(help="Labeller: scripted, replay:FILE or a litellm model.")] = None,
+    device: Annotated[str | None, typer.Option(help="cpu or cuda (train.device).")] = None,
+    run_dir: Annotated[Path | None, typer.Option("--run-dir", help="Root folder of runs (train.run_dir).")] = None,
+    resume: Annotated[str | None, typer.Option(help="Continue a run: its folder, or 'latest'.")] = None,
+    no_preference: Annotated[bool, typer.Option("--no-preference", help="PPO baseline: no labeller, no "
+                                                "predictor (preference.enabled = false).")] = False,
+) -> None:
+    """Train a policy: collect -> label -> fit -> PPO, with checkpoints you can --resume."""
+    overrides = list(set_ or [])
+    for key, value in (("sim.seed", seed), ("sim.num_envs", num_envs), ("train.iterations", iterations),
+                       ("llm.labeller", llm), ("train.device", device), ("train.run_dir", run_dir)):
+        if value is not None:
+            overrides.append(f"{key}={_toml_value(value)}")
+    if no_preference:
+        overrides.append("preference.enabled=false")
+    from lapp_cli.training.run import run_training
+
+    code = run_training(task, overrides, resume, _console())
+    raise typer.Exit(code)
+
+
+@app.command()
+def label(
+    task: Annotated[str, typer.Argument(help="Task name or TOML file.")],
+    segments: Annotated[Path | None, typer.Option(help="Saved segment pairs (lapp-pairs .npz).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Where to write the labelled pairs.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Show the first prompt, its tokens and the run's "
+                                          "estimated cost; send nothing.")] = False,
+    collect: Annotated[int | None, typer.Option(help="Roll out a random policy and save N unlabelled pairs "
+                                                "to --out (for offline labelling).")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE (TOML value).")] = None,
+    llm: Annotated[str | None, typer.Option(help="Labeller: scripted, replay:FILE or a litellm model.")] = None,
+) -> None:
+    """Label segment pairs with the task's labeller (or --dry-run to read the prompts before paying)."""
+    from lapp_cli.spec import load_task
+    from lapp_cli.tasks import resolve_task
+
+    overrides = [*(set_ or []), *([f"llm.labeller={_toml_value(llm)}"] if llm else [])]
+    spec = load_task(resolve_task(task), overrides)
+    if segments is not None and not segments.is_file():
+        raise SpecError(segments, "--segments", "file not found")
+    console = _console()
+    if dry_run:
+        from lapp_cli.labels.commands import run_label_dry_run
+
+        _pairs_file_errors(lambda: run_label_dry_run(spec, segments, console), segments)
+        return
+    if collect is not None:
+        if out is None or collect < 1:
+            raise SpecError(None, "--collect", "give a positive number of pairs and --out FILE")
+        from lapp_cli.labels.commands import rollout_pairs
+
+        pairs = rollout_pairs(spec, collect)
+        pairs.save(out)
+        console.print(f"saved {len(pairs)} unlabelled pairs to {out}", soft_wrap=True)
+        return
+    if segments is None or out is None:
+        raise SpecError(None, "--segments/--out", "give --segments FILE and --out FILE (or --dry-run, --collect N)")
+    from lapp_cli.labels.commands import run_label
+
+    batch = _pairs_file_errors(lambda: run_label(spec, segments, out, console), segments)
+    if batch.budget_hit and spec.llm.on_budget == "stop":
+        raise typer.Exit(3)
+
+
+@app.command()
+def fit(
+    task: Annotated[str, typer.Option("--task", help="Task name or TOML file (its [preference] section).")],
+    labels: Annotated[Path, typer.Option(help="Labelled pairs (.npz from lapp label or a run's dataset.npz).")],
+    out: Annotated[Path | None, typer.Option(help="Folder for the fitted predictor.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE (TOML value).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the member initialisations and the split.")] = None,
+) -> None:
+    """Fit the preference-predictor ensemble on a saved labelled dataset and print the member table."""
+    from lapp_cli.spec import load_task
+    from lapp_cli.tasks import resolve_task
+
+    spec = load_task(resolve_task(task), set_ or [])
+    if not labels.is_file():
+        raise SpecError(labels, "--labels", "file not found")
+    from lapp_cli.predictor.fit_command import run_fit
+
+    _pairs_file_errors(lambda: run_fit(spec, labels, out, _console(), seed=seed), labels)
+
+
+def _pairs_file_errors(call, path: Path | None):
+    """Unreadable or mismatched pair files are input errors (exit 2), not tracebacks."""
+    try:
+        return call()
+    except ValueError as exc:
+        raise SpecError(path, None, str(exc)) from None
+
+
+def _toml_value(value: object) -> str:
+    import json
+
+    return json.dumps(str(value)) if isinstance(value, (str, Path)) else str(value)
+
+
+_RUN_HELP = "Run directory (runs/<task>/<stamp>_<seed>) or 'latest'."
+_CKPT_HELP = "Checkpoint: iterations completed (e.g. 50) or 'latest'."
+_CMD_HELP = "Forward velocity command, m/s (default 1.5; 1.0 on stairs)."
+
+
+@app.command("eval")
+def eval_(
+    run: Annotated[str, typer.Argument(help=_RUN_HELP)],
+    metric: Annotated[str, typer.Option(help="sync_error, cadence, backflip_rotation, velocity_tracking, gait, "
+                                        "success_rate, fall_rate or all; several as a,b.")] = "all",
+    checkpoint: Annotated[str, typer.Option(help=_CKPT_HELP)] = "latest",
+    episodes: Annotated[int, typer.Option(help="Episodes (one per parallel env).")] = 10,
+    command: Annotated[float | None, typer.Option(help=_CMD_HELP)] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else.")] = False,
+    randomize: Annotated[bool, typer.Option("--randomize", help="Keep the task's domain randomisation.")] = False,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE of the run's spec.")] = None,
+) -> None:
+    """Evaluate a checkpoint: deterministic policy, fixed command, metrics with mean and spread over episodes."""
+    from lapp_cli.evaluation.commands import run_eval
+
+    raise typer.Exit(run_eval(run, metric, _console(), checkpoint=checkpoint, episodes=episodes, command=command,
+                              json_out=json_out, randomize=randomize, overrides=set_ or []))
+
+
+@app.command()
+def compare(
+    runs: Annotated[list[str], typer.Argument(help="Run directories.")],
+    metric: Annotated[str, typer.Option(help="Eval metric(s), as for lapp eval.")] = "all",
+    checkpoint: Annotated[str, typer.Option(help=_CKPT_HELP)] = "latest",
+    episodes: Annotated[int, typer.Option(help="Episodes per run.")] = 10,
+    command: Annotated[float | None, typer.Option(help=_CMD_HELP)] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else.")] = False,
+) -> None:
+    """Evaluate several runs on the same metric: one row per run (a sweep summary)."""
+    from lapp_cli.evaluation.commands import run_compare
+
+    raise typer.Exit(run_compare(runs, metric, _console(), checkpoint=checkpoint, episodes=episodes,
+                                 command=command, json_out=json_out))
+
+
+@app.command()
+def play(
+    run: Annotated[str, typer.Argument(help=_RUN_HELP)],
+    checkpoint: Annotated[str, typer.Option(help=_CKPT_HELP)] = "latest",
+    video: Annotated[Path | None, typer.Option(help="Output .mp4 (or .gif); default RUN/videos/<ckpt>.mp4.")] = None,
+    frames: Annotated[Path | None, typer.Option(help="Write PNG frames into this folder instead.")] = None,
+    seconds: Annotated[float, typer.Option(help="Length of the recording, s.")] = 10.0,
+    command: Annotated[float | None, typer.Option(help=_CMD_HELP)] = None,
+    fps: Annotated[float, typer.Option(help="Frames per second (rounded to whole policy steps).")] = 25.0,
+    width: Annotated[int, typer.Option(help="Frame width, px.")] = 640,
+    height: Annotated[int, typer.Option(help="Frame height, px.")] = 480,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE of the run's spec.")] = None,
+) -> None:
+    """Render the policy offscreen (EGL or OSMesa, no display) with a camera following the robot."""
+    from lapp_cli.evaluation.commands import run_play
+
+    raise typer.Exit(run_play(run, _console(), checkpoint=checkpoint, video=video, frames=frames, seconds=seconds,
+                              command=command, fps=fps, width=width, height=height, overrides=set_ or []))
+
+
+@app.command()
+def plot(
+    run: Annotated[str, typer.Argument(help=_RUN_HELP)],
+    out: Annotated[Path | None, typer.Option(help="Folder for the PNGs; default RUN/plots.")] = None,
+    checkpoint: Annotated[str, typer.Option(help=_CKPT_HELP)] = "latest",
+    command: Annotated[float | None, typer.Option(help=_CMD_HELP)] = None,
+    seconds: Annotated[float, typer.Option(help="Seconds of the episode in the gait diagram.")] = 5.0,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE of the run's spec.")] = None,
+) -> None:
+    """PNGs: gait diagram, base height and pitch over an episode, learning curves from TensorBoard."""
+    from lapp_cli.evaluation.commands import run_plot
+
+    raise typer.Exit(run_plot(run, _console(), out=out, checkpoint=checkpoint, command=command, seconds=seconds,
+                              overrides=set_ or []))
+
+
+@app.command()
+def export(
+    run: Annotated[str, typer.Argument(help=_RUN_HELP)],
+    format_: Annotated[str, typer.Option("--format", help="onnx or torchscript.")] = "onnx",
+    out: Annotated[Path | None, typer.Option(help="Model file; default RUN/export/policy_<ckpt>.onnx|.pt.")] = None,
+    checkpoint: Annotated[str, typer.Option(help=_CKPT_HELP)] = "latest",
+) -> None:
+    """Export the actor (with observation normalisation, any batch size) and a JSON for deployment."""
+    from lapp_cli.evaluation.commands import run_export
+
+    raise typer.Exit(run_export(run, format_, _console(), out=out, checkpoint=checkpoint))
+
+
 def main() -> None:
     try:
         app()

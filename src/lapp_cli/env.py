@@ -9,6 +9,7 @@ Per policy step (the order matters):
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
@@ -66,6 +67,7 @@ class TaskEnv:
         self.listeners: list[StepListener] = []
         self.episode_length = torch.zeros(self.num_envs, dtype=torch.long)
         self.nan_resets = 0
+        self.physics_seconds = 0.0  # wall time inside backend.step (for the time shares lapp train reports)
         self.backend.reset()
         self._obs = self.obs_builder(self.state, noise=self.obs_noise)
         self._critic_obs = self._build_critic()
@@ -96,7 +98,9 @@ class TaskEnv:
         return self._obs, self._critic_obs
 
     def step(self, actions: Tensor) -> EnvStep:
+        start = time.perf_counter()
         result = self.backend.step(actions.to("cpu"))
+        self.physics_seconds += time.perf_counter() - start
         reward, _ = self.reward(self.state)
         dones = result.terminated | result.time_outs
         for listener in self.listeners:

@@ -344,6 +344,8 @@ class Trainer:
         self._collect_relabel()
         t0 = time.perf_counter()
         env_seconds, env_rewards, pref_rewards, logs = 0.0, [], [], []
+        physics0 = self.env.physics_seconds
+        pref0 = self.pref_listener.seconds if self.pref_listener is not None else 0.0
         obs = self.vecenv.get_observations()
         alg.train_mode()
         with torch.inference_mode():
@@ -377,7 +379,9 @@ class Trainer:
             "iteration": it, "total": spec.train.iterations, "env_reward": float(np.mean(env_rewards)),
             "pref_reward": float(pref.mean()), "pref_reward_std": float(pref.std()) if pref.numel() > 1 else 0.0,
             "steps_per_s": steps * self.env.num_envs / (t2 - t0), "collect_s": t1 - t0, "update_s": t2 - t1,
-            "env_s": env_seconds, "labels": self.totals.pairs_labelled, "cost_usd": self.totals.cost_usd,
+            "env_s": env_seconds, "physics_s": self.env.physics_seconds - physics0,
+            "pref_inference_s": (self.pref_listener.seconds - pref0) if self.pref_listener is not None else 0.0,
+            "labels": self.totals.pairs_labelled, "cost_usd": self.totals.cost_usd,
             "cost_known": self.totals.cost_known, "refits": self.totals.refits,
             "relabel_running": self.inflight is not None,
             "next_relabel": (spec.preference.relabel_interval - (it + 1) % spec.preference.relabel_interval)
@@ -400,6 +404,8 @@ class Trainer:
         w.add_scalar("perf/collect_s", info["collect_s"], it)
         w.add_scalar("perf/update_s", info["update_s"], it)
         w.add_scalar("perf/env_s", info["env_s"], it)
+        w.add_scalar("perf/physics_s", info["physics_s"], it)
+        w.add_scalar("perf/pref_inference_s", info["pref_inference_s"], it)
         for name, value in info["losses"].items():
             w.add_scalar(f"ppo/{name}", float(value), it)
         merged: dict[str, list[float]] = {}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING
 
 import torch
@@ -41,6 +42,7 @@ class PreferenceListener:
         self.model: PreferenceReward | None = None
         self._stream = None
         self._last = torch.zeros(num_envs)
+        self.seconds = 0.0  # wall time spent computing r_p
 
     def set_model(self, model: PreferenceReward) -> None:
         self.model = model
@@ -49,7 +51,9 @@ class PreferenceListener:
     def on_step(self, state: dict[str, Tensor], dones: Tensor) -> None:
         if self.model is None or self._stream is None:
             return
+        start = time.perf_counter()
         self._last = self._stream.step(self.model.features(state)).to("cpu")
+        self.seconds += time.perf_counter() - start
 
     def on_reset(self, ids: Tensor) -> None:
         if self._stream is not None:

@@ -1,13 +1,16 @@
-"""Backend step() vs raw ``mujoco.batch.Batch`` stepping of the same compiled model, side by side.
+"""The full env step vs raw ``mujoco.batch.Batch`` stepping of the same compiled model, side by side.
 
 The raw loop writes random PD targets into ``ctrl`` and calls ``Batch.step(nstep=decimation)`` on a batch
 built exactly as the backend builds its own (same model, threads, persistence, end-of-step stage); the
-backend loop calls ``step(actions)`` with random actions of the same spread and resets finished envs, so
-it pays for the named state, terminations and resets.  The two alternate in short chunks, and each raw
+env loop calls ``TaskEnv.step(actions)`` of tasks/plane.toml with random actions of the same spread, so it
+pays for physics, the named state, the policy observation, the env reward (11 terms), terminations and
+resets.  The two alternate in short chunks, and each raw
 chunk starts from a copy of the backend's current simulation state, so both simulate the same robots in
 the same poses (a fallen robot costs more contacts than a standing one) under the same machine load.
 
-    .venv/bin/python benchmarks/bench_backend_raw.py [--envs 64 256 1024] [--chunks 20] [--chunk-steps 5]
+    .venv/bin/python benchmarks/bench_env.py [--envs 64 256 1024] [--chunks 20] [--chunk-steps 5]
+
+Goal: ratio >= 0.8 at 256 envs and above.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -22,7 +26,10 @@ import torch
 from mujoco import batch as mj_batch
 
 from backends.mujoco import MujocoBackend
-from lapp_cli.spec.models import SimSpec
+from lapp_cli.env import TaskEnv
+from lapp_cli.spec import load_task
+
+PLANE = Path(__file__).resolve().parents[1] / "tasks" / "plane.toml"
 
 ACTION_STD = 0.5  # policy-like jitter: targets within ~0.1 rad of the default pose
 STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)  # as the backend ends its steps
@@ -39,24 +46,24 @@ def raw_chunk(backend: MujocoBackend, raw: mj_batch.Batch, noise: np.ndarray) ->
     return time.perf_counter() - start
 
 
-def env_chunk(backend: MujocoBackend, actions: torch.Tensor) -> float:
+def env_chunk(env: TaskEnv, actions: torch.Tensor) -> float:
     start = time.perf_counter()
     for step_actions in actions:
-        done = backend.step(step_actions).dones
-        if bool(done.any()):
-            backend.reset(done)
+        env.step(step_actions)  # physics + named state + reward + resets + observation
     return time.perf_counter() - start
 
 
 def measure(num_envs: int, chunks: int, chunk_steps: int) -> dict[str, float]:
-    backend = MujocoBackend(SimSpec(num_envs=num_envs))
+    env = TaskEnv(load_task(PLANE, [f"sim.num_envs={num_envs}"]))
+    backend = env.backend
+    assert isinstance(backend, MujocoBackend)
     raw = mj_batch.Batch(backend.model, num_envs, nthread=backend.nthread, persistent=True)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     shape = (chunk_steps, num_envs, backend.num_actions)
     raw_time = env_time = 0.0
     for k in range(chunks + 1):  # the first chunk warms up and is not counted
         r = raw_chunk(backend, raw, rng.normal(size=shape) * ACTION_STD)
-        e = env_chunk(backend, torch.randn(shape, generator=gen) * ACTION_STD)
+        e = env_chunk(env, torch.randn(shape, generator=gen) * ACTION_STD)
         if k:
             raw_time, env_time = raw_time + r, env_time + e
     steps = chunks * chunk_steps * num_envs
@@ -73,7 +80,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = {n: measure(n, args.chunks, args.chunk_steps) for n in args.envs}
-    print(f"{'envs':>6} {'raw policy steps/s':>19} {'backend steps/s':>16} {'ratio':>6} {'raw physics/s':>14}")
+    print(f"{'envs':>6} {'raw policy steps/s':>19} {'env steps/s':>16} {'ratio':>6} {'raw physics/s':>14}")
     for n, m in rows.items():
         print(f"{n:>6} {m['raw_policy_steps_s']:>19.0f} {m['env_policy_steps_s']:>16.0f} {m['ratio']:>6.2f} "
               f"{m['raw_physics_steps_s']:>14.0f}")
@@ -82,7 +89,7 @@ def main() -> None:
         for key in ("raw_policy_steps_s", "env_policy_steps_s", "ratio"):
             metrics[f"{key}_{n}"] = round(m[key], 3 if key == "ratio" else 1)
     metrics["nthread"] = next(iter(rows.values()))["nthread"]
-    print(json.dumps({"benchmark": "backend_raw", "metrics": metrics}))
+    print(json.dumps({"benchmark": "env", "metrics": metrics}))
 
 
 if __name__ == "__main__":
