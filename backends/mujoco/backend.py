@@ -384,6 +384,21 @@ class MujocoBackend:
         return (f"MujocoBackend(robot={self.robot.name!r}, terrain={self.terrain.kind!r}, "
                 f"num_envs={self.num_envs}, nthread={self.nthread})")
 
+    def render(self, renderer: Any, env: int = 0, camera: Any = -1, decorate: Any = None) -> np.ndarray:
+        """RGB frame (H, W, 3) uint8 of simulation ``env`` through a caller-owned ``mujoco.Renderer``.
+
+        ``camera`` is what ``Renderer.update_scene`` takes; ``decorate(scene, data)`` may add or recolour
+        scene geoms before drawing.  The persistent batch keeps each env's positions current, so the
+        env's MjData copy is drawable as it is.
+        """
+        if getattr(self, "_render_data", None) is None:
+            self._render_data = mujoco.MjData(self.model)
+        data = self.batch.get_data(int(env), self._render_data)
+        renderer.update_scene(data, camera)
+        if decorate is not None:
+            decorate(renderer.scene, data)
+        return renderer.render()
+
     def info(self) -> dict[str, Any]:
         """What a benchmark or a run log wants to know about this simulation."""
         o = self.model.opt

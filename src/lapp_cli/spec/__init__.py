@@ -1,7 +1,22 @@
-"""Task specs: pydantic models of the task TOML, ``extends`` merging, ``--set`` overrides, errors."""
+"""Task specs: pydantic models of the task TOML, ``extends`` merging, ``--set`` overrides, errors.
+
+Names load lazily so that ``lapp --help`` (which only needs ``SpecError``) never builds the models.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.spec.loader import dumps_toml, find_file, load_task, resolved_dict
-from lapp_cli.spec.models import TaskSpec
 
-__all__ = ["SpecError", "TaskSpec", "dumps_toml", "find_file", "load_task", "resolved_dict"]
+_EXPORTS = {"TaskSpec": "models", "dumps_toml": "loader", "find_file": "loader", "load_task": "loader",
+            "resolved_dict": "loader"}
+
+__all__ = ["SpecError", *sorted(_EXPORTS)]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)

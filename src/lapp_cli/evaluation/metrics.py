@@ -1,0 +1,195 @@
+"""What ``lapp eval --metric NAME`` reports, as data over the registry's metrics, and how it is summarised.
+
+Each eval metric is a group of rows; a row is one registry metric (``lapp_cli.metrics``) evaluated over
+each whole episode, then summarised over the K episodes (mean, std, min, max).  Nothing is computed here
+that the registry does not define, except the per-episode flags ``fall_rate`` and ``success_rate``.
+
+Success is defined per task, in ``SUCCESS`` below, as conditions on the same registry metrics.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from lapp_cli.metrics import METRICS
+from lapp_cli.metrics.library import episode_metric
+from lapp_cli.spec.errors import SpecError
+from lapp_cli.state import FEET
+
+if TYPE_CHECKING:
+    from lapp_cli.spec.models import TaskSpec
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str  # key in the table and the JSON
+    metric: str  # registry metric
+    unit: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+GROUPS: dict[str, tuple[Row, ...]] = {
+    "sync_error": (Row("sync_error", "sync_error", "1"),),
+    "cadence": (Row("cadence", "cadence", "1/s"),),
+    "backflip_rotation": (Row("backflip_rotation", "backflip_rotation", "deg"),),
+    "velocity_tracking": (Row("velocity_error", "velocity_error", "m/s"),
+                          Row("forward_velocity", "forward_velocity", "m/s")),
+    "gait": (
+        *(Row(f"contact_fraction_{f}", "contact_fraction", "1", {"foot": f}) for f in FEET),
+        *(Row(f"touchdown_rate_{f}", "touchdown_rate", "1/s", {"foot": f}) for f in FEET),
+        *(Row(f"foot_slip_{f}", "foot_slip", "m/s", {"foot": f}) for f in FEET),
+        Row("foot_slip", "foot_slip", "m/s", {"foot": "mean"}),
+    ),
+}
+FLAGS = ("success_rate", "fall_rate")  # per-episode flags rather than registry metrics
+NAMES = (*GROUPS, *FLAGS)
+
+
+@dataclass(frozen=True)
+class Condition:
+    metric: str  # registry metric over the episode
+    op: Literal[">=", "<="]
+    value: float
+    last_s: float | None = None  # over the episode's last seconds only; None = the whole episode
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def holds(self, episode: dict[str, np.ndarray], dt: float) -> bool:
+        if self.last_s is not None:
+            n = max(1, round(self.last_s / dt))
+            episode = {k: v[-n:] for k, v in episode.items()}
+        x = episode_metric(self.metric, episode, dt, self.params)
+        return x >= self.value if self.op == ">=" else x <= self.value
+
+
+@dataclass(frozen=True)
+class SuccessRule:
+    description: str
+    conditions: tuple[Condition, ...]
+    no_termination: bool = True  # an episode that ends in a termination has failed
+
+    def succeeded(self, episode: dict[str, np.ndarray], dt: float, terminated: bool) -> bool:
+        if terminated and self.no_termination:
+            return False
+        return all(c.holds(episode, dt) for c in self.conditions)
+
+
+# The paper's backflip: a full backward turn in the air and a landing on the feet.  330 deg leaves room for
+# a landing that under-rotates a little; upright over the last 0.5 s means it stayed on its feet.
+SUCCESS: dict[str, SuccessRule] = {
+    "backflip": SuccessRule(
+        "at least 330 deg of backward rotation, the base and hips never touching the ground, and upright "
+        "(tilt under ~37 deg) through the last 0.5 s",
+        (Condition("backflip_rotation", ">=", 330.0), Condition("base_contact_rate", "<=", 0.0),
+         Condition("upright", ">=", 1.0, last_s=0.5)),
+    ),
+}
+
+# Recorded for plots beside whatever the metrics need.
+PLOT_STATE = ("feet_contacts", "base_height", "base_rpy", "projected_gravity", "base_pos")
+
+
+def success_rule(spec: TaskSpec) -> SuccessRule | None:
+    """The task's rule, looked up by name, then by the file it extends (a variant of backflip is one)."""
+    if spec.task.name in SUCCESS:
+        return SUCCESS[spec.task.name]
+    if spec.task.extends:
+        return SUCCESS.get(Path(spec.task.extends).stem)
+    return None
+
+
+def cannot_compute(name: str, spec: TaskSpec) -> str | None:
+    """Why the task cannot compute eval metric ``name``, or None when it can."""
+    if name == "success_rate" and success_rule(spec) is None:
+        return (f"success_rate is not defined for task {spec.task.name!r} "
+                f"(defined for: {', '.join(sorted(SUCCESS))})")
+    if name == "velocity_tracking" and not spec.sim.commands.enabled:
+        return f"task {spec.task.name!r} has no velocity command (sim.commands.enabled = false)"
+    return None
+
+
+def resolve(names: str | Sequence[str], spec: TaskSpec) -> list[str]:
+    """Eval metric names from ``a,b`` or a list; ``all`` = every one the task can compute.  SpecError else."""
+    items = [n.strip() for part in ([names] if isinstance(names, str) else names) for n in part.split(",")]
+    items = [n for n in items if n]
+    if not items:
+        raise SpecError(None, "--metric", f"give at least one metric: {', '.join(NAMES)} or all")
+    out: list[str] = []
+    for name in items:
+        if name == "all":
+            out += [n for n in NAMES if cannot_compute(n, spec) is None and n not in out]
+            continue
+        if name not in NAMES:
+            close = difflib.get_close_matches(name, [*NAMES, "all"], n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise SpecError(None, "--metric", f"unknown metric {name!r}{hint}; choose from "
+                            f"{', '.join(NAMES)} or all")
+        reason = cannot_compute(name, spec)
+        if reason is not None:
+            raise SpecError(None, "--metric", reason)
+        if name not in out:
+            out.append(name)
+    return out
+
+
+def required_state(names: Sequence[str], spec: TaskSpec) -> list[str]:
+    """State variables to record so that ``names`` (and the plots) can be computed."""
+    wanted: list[str] = list(PLOT_STATE)
+    metrics = [row.metric for n in names for row in GROUPS.get(n, ())]
+    rule = success_rule(spec)
+    if "success_rate" in names and rule is not None:
+        metrics += [c.metric for c in rule.conditions]
+    for metric in metrics:
+        wanted += [v for v in METRICS.get(metric).requires if v not in wanted]
+    return wanted
+
+
+@dataclass
+class Episodes:
+    """K recorded episodes: each a dict of (T_k, *shape) state arrays, and whether it ended in a termination."""
+
+    data: list[dict[str, np.ndarray]]
+    terminated: np.ndarray  # (K,) bool
+    dt: float
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    @property
+    def lengths_s(self) -> np.ndarray:
+        return np.array([len(next(iter(ep.values()))) * self.dt for ep in self.data])
+
+
+def stats(values: np.ndarray, unit: str, group: str) -> dict[str, Any]:
+    v = np.asarray(values, dtype=np.float64)
+    return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
+            "n": len(v), "unit": unit, "group": group, "values": [float(x) for x in v]}
+
+
+def summarize(names: Sequence[str], episodes: Episodes, spec: TaskSpec) -> dict[str, dict[str, Any]]:
+    """Row label -> mean, std, min, max over the episodes (and the per-episode values)."""
+    if not len(episodes):
+        raise ValueError("no episodes to summarise")
+    out: dict[str, dict[str, Any]] = {}
+    dt = episodes.dt
+    for name in names:
+        if name == "fall_rate":
+            out["fall_rate"] = stats(episodes.terminated.astype(np.float64), "per episode", name)
+            out["episode_length"] = stats(episodes.lengths_s, "s", name)
+        elif name == "success_rate":
+            rule = success_rule(spec)
+            if rule is None:
+                raise SpecError(None, "--metric", str(cannot_compute(name, spec)))
+            flags = [rule.succeeded(ep, dt, bool(t)) for ep, t in zip(episodes.data, episodes.terminated,
+                                                                       strict=True)]
+            out["success_rate"] = stats(np.array(flags, dtype=np.float64), "1", name)
+        else:
+            for row in GROUPS[name]:
+                values = [episode_metric(row.metric, ep, dt, row.params) for ep in episodes.data]
+                out[row.label] = stats(np.array(values), row.unit, name)
+    return out
