@@ -22,9 +22,16 @@ setup: $(STAMP)
 test: setup
 	$(VENV)/bin/pytest -q
 
+# A short plane run with the offline scripted teacher and the CPU-sized predictor (a few minutes on 2 cores).
+# Longer runs: `make train TRAIN_ARGS="--iterations 300"` or call `lapp train` directly.
+TRAIN_ARGS ?= --iterations 40
+QUICK = --num-envs 256 --set preference.initial_pairs=200 --set preference.relabel_interval=20 \
+	--set preference.layers=2 --set preference.embed_dim=32 --set preference.heads=4 \
+	--set preference.n_max=30 --set preference.n_min=10 \
+	--set 'ppo.actor_hidden=[256,128,64]' --set 'ppo.critic_hidden=[256,128,64]' --set train.save_interval=20
+
 train: setup
-	$(VENV)/bin/lapp tasks validate tasks/*.toml
-	$(VENV)/bin/lapp tasks show tasks/plane.toml
+	$(VENV)/bin/lapp train tasks/plane.toml $(QUICK) $(TRAIN_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check src backends tests benchmarks

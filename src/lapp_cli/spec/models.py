@@ -317,6 +317,8 @@ class PpoSpec(Strict):
     max_grad_norm: float = Field(1.0, gt=0)
     num_steps_per_env: int = Field(24, ge=1)
     empirical_normalization: bool = False
+    reward_scale: float = Field(1.0, gt=0, description="PPO sees reward_scale * (r_E + beta * r_p); the "
+                                "optimum is unchanged, the critic's targets are smaller")
 
 
 class TrainSpec(Strict):

@@ -30,6 +30,7 @@ class LappVecEnv(VecEnv):
         self.episode_length_buf = env.episode_length
         self.device = device
         self.cfg: dict[str, Any] = {"task": env.spec.task.name}
+        self.reward_scale = env.spec.ppo.reward_scale
         self.last_env_reward = torch.zeros(self.num_envs)
         self.last_pref_reward = torch.zeros(self.num_envs)
 
@@ -52,4 +53,5 @@ class LappVecEnv(VecEnv):
             log["/reward/preference_step_mean"] = r_p.mean()
         log["/reward/env_step_mean"] = out.reward.mean()
         extras = {"time_outs": out.time_outs.to(self.device), "log": log}
+        reward = reward * self.reward_scale if self.reward_scale != 1.0 else reward
         return (self._obs(out.obs, out.critic_obs), reward.to(self.device), out.dones.to(self.device), extras)
