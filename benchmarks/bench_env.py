@@ -77,6 +77,8 @@ def main() -> None:
     parser.add_argument("--envs", type=int, nargs="+", default=[64, 256, 1024])
     parser.add_argument("--chunks", type=int, default=20)
     parser.add_argument("--chunk-steps", type=int, default=5, help="policy steps per chunk")
+    parser.add_argument("--pybullet-envs", type=int, nargs="+", default=[64, 256])
+    parser.add_argument("--no-pybullet", action="store_true", help="MuJoCo only")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = {n: measure(n, args.chunks, args.chunk_steps) for n in args.envs}
@@ -89,6 +91,15 @@ def main() -> None:
         for key in ("raw_policy_steps_s", "env_policy_steps_s", "ratio"):
             metrics[f"{key}_{n}"] = round(m[key], 3 if key == "ratio" else 1)
     metrics["nthread"] = next(iter(rows.values()))["nthread"]
+    if not args.no_pybullet:  # the second backend beside MuJoCo, full TaskEnv step on both, same run
+        from bench_pybullet import backends_side_by_side
+
+        print(f"\n{'envs':>6} {'MuJoCo env steps/s':>19} {'PyBullet env steps/s':>21} {'ratio':>6}")
+        for n in args.pybullet_envs:
+            pb = backends_side_by_side(n, max(2, args.chunks // 3), args.chunk_steps)
+            print(f"{n:>6} {pb['mujoco_steps_s']:>19.0f} {pb['pybullet_steps_s']:>21.0f} {pb['ratio']:>6.2f}")
+            metrics |= {f"pybullet_env_policy_steps_s_{n}": round(pb["pybullet_steps_s"], 1),
+                        f"pybullet_over_mujoco_{n}": round(pb["ratio"], 3)}
     print(json.dumps({"benchmark": "env", "metrics": metrics}))
 
 

@@ -166,3 +166,11 @@ def test_resolved_spec_round_trips_and_redacts_secrets(tmp_path: Path) -> None:
     again = load_task(out)
     assert again.model_dump(exclude={"llm", "task"}) == spec.model_dump(exclude={"llm", "task"})
     assert again.task.name == spec.task.name and again.task.extends is None
+
+
+def test_pybullet_support_is_checked_at_validation() -> None:
+    for path in sorted(TASKS.glob("*.toml")):
+        assert load_task(path, ["sim.backend=pybullet"]).sim.backend == "pybullet"
+    with pytest.raises(SpecError, match="not supported on pybullet") as err:
+        load_task(TASKS / "plane.toml", ["sim.backend=pybullet", "sim.robot=menagerie:unitree_go2"])
+    assert err.value.key == "sim.robot"

@@ -181,6 +181,10 @@ def check_names(spec: TaskSpec, file: Path | str) -> None:
     if spec.sim.backend not in backends:
         raise SpecError(file, "sim.backend", f"unknown backend {spec.sim.backend!r}"
                         f"{close_match(spec.sim.backend, backends)}; installed: {', '.join(backends)}")
+    if spec.sim.backend == "pybullet":  # what PyBullet cannot build is a spec error, not a crash at run time
+        from backends.pybullet.support import check_supported
+
+        check_supported(spec.sim, file)
     for name, term in spec.reward.items():
         if name not in REWARD_TERMS:
             raise SpecError(file, f"reward.{name}", f"unknown reward term{close_match(name, REWARD_TERMS)}")

@@ -1,0 +1,19 @@
+"""PyBullet simulator backend: a URDF generated from the robot description, the same terrains, named state.
+
+``PybulletBackend`` is imported on first use, so ``backends.pybullet.support`` (what the backend can
+simulate) stays importable without PyBullet, e.g. for spec validation.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["PybulletBackend"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "PybulletBackend":
+        from backends.pybullet.backend import PybulletBackend
+
+        return PybulletBackend
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
