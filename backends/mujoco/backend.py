@@ -21,6 +21,7 @@ import torch
 from mujoco import batch as mj_batch
 
 from backends.base import StepResult
+from backends.common import update_feet_air
 from backends.mujoco.model import compile_model, restitution_solref, sensor_index
 from backends.mujoco.rotations import from_pitch, gravity_in_body, rotate, rotate_inverse, rpy
 from backends.mujoco.streams import EnvStreams
@@ -355,14 +356,7 @@ class MujocoBackend:
         s, dt = self._np, self.dt
         np.subtract(s["joint_vel"], self._last_joint_vel, out=s["joint_acc"])
         s["joint_acc"] /= dt
-        contact = s["feet_contacts"] > 0
-        touchdown = contact & ~self._last_contact
-        air = s["feet_air_time"]
-        air += dt
-        s["feet_touchdown"][:] = touchdown
-        np.copyto(s["feet_last_air_time"], air, where=touchdown)
-        air[contact] = 0.0
-        self._last_contact[:] = contact
+        update_feet_air(s, self._last_contact, dt)
         np.maximum(s["base_height_max"], s["base_height"], out=s["base_height_max"])
         self.episode_step += 1
         s["time"][:, 0] = self.episode_step * dt
