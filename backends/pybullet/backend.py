@@ -40,7 +40,7 @@ import pybullet as p
 import torch
 
 from backends.base import StepResult
-from backends.common import update_feet_air
+from backends.common import terminated, update_previous_step_entries
 from backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, SPAWN_JITTER, default_pose
 from backends.mujoco.rotations import from_pitch, gravity_in_body, rotate, rotate_inverse, rpy
 from backends.mujoco.streams import EnvStreams
@@ -514,25 +514,12 @@ class PybulletBackend:
     def _bookkeep(self) -> None:
         """Entries that depend on the previous policy step (all envs)."""
         s, dt = self._np, self.dt
-        np.subtract(s["joint_vel"], self._last_joint_vel, out=s["joint_acc"])
-        s["joint_acc"] /= dt
-        update_feet_air(s, self._last_contact, dt)
-        np.maximum(s["base_height_max"], s["base_height"], out=s["base_height_max"])
+        update_previous_step_entries(s, self._last_joint_vel, self._last_contact, dt)
         self.episode_step += 1
         s["time"][:, 0] = self.episode_step * dt
 
     def _terminated(self) -> np.ndarray:
-        t, s = self.sim.termination, self._np
-        out = np.zeros(self.num_envs, dtype=bool)
-        if t.base_contact:
-            out |= s["base_contact"][:, 0] > 0
-        if t.max_roll is not None:
-            out |= np.abs(s["base_rpy"][:, 0]) > t.max_roll
-        if t.max_pitch is not None:
-            out |= np.abs(s["base_rpy"][:, 1]) > t.max_pitch
-        if t.min_base_height is not None:
-            out |= s["base_height"][:, 0] < t.min_base_height
-        return out
+        return terminated(self.sim.termination, self._np)
 
     def __repr__(self) -> str:
         return (f"PybulletBackend(robot={self.robot.name!r}, terrain={self.terrain.kind!r}, "
