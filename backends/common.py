@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from backends.mujoco.rotations import from_pitch
+
 if TYPE_CHECKING:
-    from lapp_cli.spec.models import TerminationSpec
+    from backends.mujoco.streams import EnvStreams
+    from backends.terrain import Terrain
+    from lapp_cli.spec.models import SimSpec, TerminationSpec
 
 
 def update_feet_air(state: dict[str, np.ndarray], last_contact: np.ndarray, dt: float) -> None:
@@ -49,3 +54,50 @@ def terminated(termination: TerminationSpec, state: dict[str, np.ndarray]) -> np
     if termination.min_base_height is not None:
         out |= state["base_height"][:, 0] < termination.min_base_height
     return out
+
+
+SPAWN_JITTER = 0.5  # m: half-width of the random xy offset around the tile centre
+
+
+def env_rows(ids: Any, num_envs: int) -> np.ndarray:
+    """Sorted unique env indices (int32) from None (all), a bool mask, or ids (torch or numpy)."""
+    if ids is None:
+        return np.arange(num_envs, dtype=np.int32)
+    arr = ids.detach().cpu().numpy() if hasattr(ids, "detach") else np.asarray(ids)
+    if arr.dtype == bool:
+        arr = np.flatnonzero(arr)
+    return np.unique(arr.astype(np.int64)).astype(np.int32)
+
+
+@dataclass
+class Spawn:
+    """Fresh-episode poses, drawn the same way on every backend (same seed, same robots)."""
+
+    pos: np.ndarray  # (n, 3) base position, world
+    quat: np.ndarray  # (n, 4) base orientation, w x y z
+    joints: np.ndarray  # (n, 12) joint angles
+    base_vel: np.ndarray  # (n, 6) free-joint velocity: world linear, body angular
+
+
+def draw_spawn(sim: SimSpec, terrain: Terrain, streams: EnvStreams, rows: np.ndarray, default_pose: np.ndarray,
+               joint_lo: np.ndarray, joint_hi: np.ndarray) -> Spawn:
+    init, rand, st = sim.init, sim.randomization, streams
+    n = len(rows)
+    origin = terrain.origins[rows % terrain.num_tiles]
+    xy = origin + st.uniform(rows, -SPAWN_JITTER, SPAWN_JITTER, 2)
+    ground = terrain.height(xy[:, 0], xy[:, 1])
+    height = np.full(n, init.base_height)
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    if rand.air_start_fraction > 0:  # jump / backflip warm-up: some episodes start in the air
+        u = st.uniform(rows, 0.0, 1.0, 3)
+        air = u[:, 0] < rand.air_start_fraction
+        lo, hi = rand.air_start_height
+        height = np.where(air, lo + (hi - lo) * u[:, 1], height)
+        lo, hi = rand.air_start_pitch
+        quat = np.where(air[:, None], from_pitch(lo + (hi - lo) * u[:, 2]), quat)
+    lo, hi = init.joint_pos_scale
+    joints = np.clip(default_pose * st.uniform(rows, lo, hi, len(default_pose)), joint_lo, joint_hi)
+    base_vel = np.zeros((n, 6))
+    if init.base_vel > 0:
+        base_vel = st.uniform(rows, -init.base_vel, init.base_vel, 6)
+    return Spawn(np.column_stack([xy, ground + height]), quat, joints, base_vel)

@@ -21,9 +21,9 @@ import torch
 from mujoco import batch as mj_batch
 
 from backends.base import StepResult
-from backends.common import terminated, update_previous_step_entries
+from backends.common import draw_spawn, env_rows, terminated, update_previous_step_entries
 from backends.mujoco.model import compile_model, restitution_solref, sensor_index
-from backends.mujoco.rotations import from_pitch, gravity_in_body, rotate, rotate_inverse, rpy
+from backends.mujoco.rotations import gravity_in_body, rotate, rotate_inverse, rpy
 from backends.mujoco.streams import EnvStreams
 from backends.robots import Robot, load_robot
 from backends.terrain import build_terrain
@@ -35,7 +35,6 @@ if TYPE_CHECKING:
 CONTACT_FORCE = 1.0  # N: a foot / the base touches the ground above this force
 COLLISION_FORCE = 0.1  # N: a thigh / calf counts as a collision above this force
 MAX_SPEED = 500.0  # m/s or rad/s: any qvel beyond is an exploded simulation
-SPAWN_JITTER = 0.5  # m: half-width of the random xy offset around the tile centre
 _BAD_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                                   mujoco.mjtWarning.mjWARN_BADQACC)]
 _VEL = int(mujoco.mjtStage.mjSTAGE_VEL)
@@ -239,38 +238,17 @@ class MujocoBackend:
 
     # ------------------------------------------------------------------ resets
     def _rows(self, ids: torch.Tensor | np.ndarray | None) -> np.ndarray:
-        if ids is None:
-            return np.arange(self.num_envs, dtype=np.int32)
-        arr = ids.detach().cpu().numpy() if isinstance(ids, torch.Tensor) else np.asarray(ids)
-        if arr.dtype == bool:
-            arr = np.flatnonzero(arr)
-        return np.unique(arr.astype(np.int64)).astype(np.int32)
+        return env_rows(ids, self.num_envs)
 
     def _spawn(self, rows: np.ndarray) -> None:
-        init, rand, st = self.sim.init, self.sim.randomization, self._streams
-        n = len(rows)
-        origin = self.terrain.origins[rows % self.terrain.num_tiles]
-        xy = origin + st.uniform(rows, -SPAWN_JITTER, SPAWN_JITTER, 2)
-        ground = self.terrain.height(xy[:, 0], xy[:, 1])
-        height = np.full(n, init.base_height)
-        quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
-        if rand.air_start_fraction > 0:
-            u = st.uniform(rows, 0.0, 1.0, 3)
-            air = u[:, 0] < rand.air_start_fraction
-            lo, hi = rand.air_start_height
-            height = np.where(air, lo + (hi - lo) * u[:, 1], height)
-            lo, hi = rand.air_start_pitch
-            quat = np.where(air[:, None], from_pitch(lo + (hi - lo) * u[:, 2]), quat)
+        spawn = draw_spawn(self.sim, self.terrain, self._streams, rows, self.default_joint_pos,
+                           self._joint_lo, self._joint_hi)
         qpos, qvel = self._qpos, self._qvel
-        qpos[rows, 0:2] = xy
-        qpos[rows, 2] = ground + height
-        qpos[rows, 3:7] = quat
-        lo, hi = init.joint_pos_scale
-        joints = self.default_joint_pos * st.uniform(rows, lo, hi, self.num_actions)
-        qpos[rows, 7:] = np.clip(joints, self._joint_lo, self._joint_hi)
+        qpos[rows, 0:3] = spawn.pos
+        qpos[rows, 3:7] = spawn.quat
+        qpos[rows, 7:] = spawn.joints
         qvel[rows] = 0.0
-        if init.base_vel > 0:
-            qvel[rows, 0:6] = st.uniform(rows, -init.base_vel, init.base_vel, 6)
+        qvel[rows, 0:6] = spawn.base_vel
         self._ctrl[rows] = self.default_joint_pos
 
     def _randomize_model(self, rows: np.ndarray) -> None:

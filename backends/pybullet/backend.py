@@ -40,9 +40,9 @@ import pybullet as p
 import torch
 
 from backends.base import StepResult
-from backends.common import terminated, update_previous_step_entries
-from backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, SPAWN_JITTER, default_pose
-from backends.mujoco.rotations import from_pitch, gravity_in_body, rotate, rotate_inverse, rpy
+from backends.common import draw_spawn, env_rows, terminated, update_previous_step_entries
+from backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, default_pose
+from backends.mujoco.rotations import gravity_in_body, rotate, rotate_inverse, rpy
 from backends.mujoco.streams import EnvStreams
 from backends.pybullet.frames import InertialFrame, wxyz_to_xyzw, xyzw_to_wxyz
 from backends.pybullet.support import check_supported
@@ -357,37 +357,13 @@ class PybulletBackend:
 
     # ------------------------------------------------------------------ resets
     def _rows(self, ids: torch.Tensor | np.ndarray | None) -> np.ndarray:
-        if ids is None:
-            return np.arange(self.num_envs, dtype=np.int32)
-        arr = ids.detach().cpu().numpy() if isinstance(ids, torch.Tensor) else np.asarray(ids)
-        if arr.dtype == bool:
-            arr = np.flatnonzero(arr)
-        return np.unique(arr.astype(np.int64)).astype(np.int32)
+        return env_rows(ids, self.num_envs)
 
     def _spawn(self, rows: np.ndarray) -> None:
         """Pose, velocity and joints of fresh episodes, drawn exactly as the MuJoCo backend draws them."""
-        init, rand, st = self.sim.init, self.sim.randomization, self._streams
-        n = len(rows)
-        origin = self.terrain.origins[rows % self.terrain.num_tiles]
-        xy = origin + st.uniform(rows, -SPAWN_JITTER, SPAWN_JITTER, 2)
-        ground = self.terrain.height(xy[:, 0], xy[:, 1])
-        height = np.full(n, init.base_height)
-        quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
-        if rand.air_start_fraction > 0:
-            u = st.uniform(rows, 0.0, 1.0, 3)
-            air = u[:, 0] < rand.air_start_fraction
-            lo, hi = rand.air_start_height
-            height = np.where(air, lo + (hi - lo) * u[:, 1], height)
-            lo, hi = rand.air_start_pitch
-            quat = np.where(air[:, None], from_pitch(lo + (hi - lo) * u[:, 2]), quat)
-        lo, hi = init.joint_pos_scale
-        joints = np.clip(self.default_joint_pos * st.uniform(rows, lo, hi, self.num_actions),
-                         self._joint_lo, self._joint_hi)
-        lin, ang_body = np.zeros((n, 3)), np.zeros((n, 3))
-        if init.base_vel > 0:
-            v = st.uniform(rows, -init.base_vel, init.base_vel, 6)  # MuJoCo's free joint: world linear, body angular
-            lin, ang_body = v[:, :3], v[:, 3:]
-        self._place(rows, np.column_stack([xy, ground + height]), quat, joints, lin, ang_body)
+        spawn = draw_spawn(self.sim, self.terrain, self._streams, rows, self.default_joint_pos,
+                           self._joint_lo, self._joint_hi)
+        self._place(rows, spawn.pos, spawn.quat, spawn.joints, spawn.base_vel[:, :3], spawn.base_vel[:, 3:])
         self._target[rows] = self.default_joint_pos
 
     def _place(self, rows: np.ndarray, pos: np.ndarray, quat: np.ndarray, joints: np.ndarray, lin: np.ndarray,
