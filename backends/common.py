@@ -12,7 +12,7 @@ from backends.mujoco.rotations import from_pitch
 if TYPE_CHECKING:
     from backends.mujoco.streams import EnvStreams
     from backends.terrain import Terrain
-    from lapp_cli.spec.models import SimSpec, TerminationSpec
+    from lapp_cli.spec.models import ControlSpec, SimSpec, TerminationSpec
 
 
 def update_feet_air(state: dict[str, np.ndarray], last_contact: np.ndarray, dt: float) -> None:
@@ -101,3 +101,29 @@ def draw_spawn(sim: SimSpec, terrain: Terrain, streams: EnvStreams, rows: np.nda
     if init.base_vel > 0:
         base_vel = st.uniform(rows, -init.base_vel, init.base_vel, 6)
     return Spawn(np.column_stack([xy, ground + height]), quat, joints, base_vel)
+
+
+def start_episodes(state: dict[str, np.ndarray], rows: np.ndarray, last_joint_vel: np.ndarray,
+                   last_contact: np.ndarray) -> None:
+    """Clear the history entries of freshly reset envs (after their state was read)."""
+    for name in ("actions", "last_actions", "joint_acc", "feet_air_time", "feet_last_air_time",
+                 "feet_touchdown", "time"):
+        state[name][rows] = 0.0
+    state["last_base_rpy"][rows] = state["base_rpy"][rows]
+    state["last_projected_gravity"][rows] = state["projected_gravity"][rows]
+    state["base_height_max"][rows] = state["base_height"][rows]
+    last_joint_vel[rows] = state["joint_vel"][rows]
+    last_contact[rows] = state["feet_contacts"][rows] > 0
+
+
+def begin_step(state: dict[str, np.ndarray], actions: Any, control: ControlSpec, default_pose: np.ndarray,
+               target: np.ndarray, last_joint_vel: np.ndarray) -> None:
+    """Store this step's actions (clipped) and the previous step's entries; write the PD targets."""
+    a = np.asarray(actions.detach().cpu().numpy() if hasattr(actions, "detach") else actions, dtype=np.float32)
+    state["last_actions"][:] = state["actions"]
+    np.clip(a, -control.clip_actions, control.clip_actions, out=state["actions"])
+    np.multiply(state["actions"], control.action_scale, out=target)
+    target += default_pose
+    state["last_base_rpy"][:] = state["base_rpy"]
+    state["last_projected_gravity"][:] = state["projected_gravity"]
+    last_joint_vel[:] = state["joint_vel"]

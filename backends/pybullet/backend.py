@@ -40,7 +40,7 @@ import pybullet as p
 import torch
 
 from backends.base import StepResult
-from backends.common import draw_spawn, env_rows, terminated, update_previous_step_entries
+from backends.common import begin_step, draw_spawn, env_rows, start_episodes, terminated, update_previous_step_entries
 from backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, default_pose
 from backends.mujoco.rotations import gravity_in_body, rotate, rotate_inverse, rpy
 from backends.mujoco.streams import EnvStreams
@@ -243,29 +243,14 @@ class PybulletBackend:
         self._spawn(rows)
         s = self._np
         self._read(rows, contacts=False)
-        for name in ("actions", "last_actions", "joint_acc", "feet_air_time", "feet_last_air_time",
-                     "feet_touchdown", "time"):
-            s[name][rows] = 0.0
-        s["last_base_rpy"][rows] = s["base_rpy"][rows]
-        s["last_projected_gravity"][rows] = s["projected_gravity"][rows]
-        s["base_height_max"][rows] = s["base_height"][rows]
-        self._last_joint_vel[rows] = s["joint_vel"][rows]
-        self._last_contact[rows] = s["feet_contacts"][rows] > 0
+        start_episodes(s, rows, self._last_joint_vel, self._last_contact)
         self.episode_step[rows] = 0
         self._sample_commands(rows)
 
     def step(self, actions: torch.Tensor) -> StepResult:
         s = self._np
-        a = np.asarray(actions.detach().cpu().numpy(), dtype=np.float32)
-        clip = self.sim.control.clip_actions
-        s["last_actions"][:] = s["actions"]
-        np.clip(a, -clip, clip, out=s["actions"])
-        np.multiply(s["actions"], self.sim.control.action_scale, out=self._target)
-        self._target += self.default_joint_pos
+        begin_step(s, actions, self.sim.control, self.default_joint_pos, self._target, self._last_joint_vel)
         self._push()
-        s["last_base_rpy"][:] = s["base_rpy"]
-        s["last_projected_gravity"][:] = s["projected_gravity"]
-        self._last_joint_vel[:] = s["joint_vel"]
 
         self._nan[:] = False
         for _ in range(self.decimation):
