@@ -6,9 +6,11 @@ history), 24-step segments, the default 15 predictor inputs.
 
     .venv/bin/python benchmarks/bench_predictor.py [--threads 1] [--cap-epochs 2] [--full]
 
-Paper-size fits take tens of minutes on 2 CPU cores, so by default they run ``--cap-epochs`` epochs per
-member and the full fit time is extrapolated from the measured seconds per member-epoch (labelled
-"extrapolated"); ``--full`` runs them to the end instead.  Ends with one JSON line.
+Paper-size fits take tens of minutes on 2 CPU cores, so by default the timing fits run ``--cap-epochs``
+epochs per member and the full fit time is extrapolated from the measured seconds per member-epoch
+(labelled "extrapolated"); ``--full`` runs them to the end instead.  The accuracy section trains both
+sizes to the end with ``--accuracy-members`` members (paper size: ~20 min of the ~45 min a default run
+takes on 2 shared cores; ``--skip-accuracy`` leaves it out).  Ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -153,6 +155,7 @@ def bench_inference(args: argparse.Namespace) -> dict[str, float]:
             out[f"env_step_ms_{n}"] = env_ms[n]
     sizes = [(name, p["layers"], p["embed_dim"], p["heads"]) for name, p in PRESETS.items()]
     sizes += [(f"{lay}x{emb}", lay, emb, h) for lay, emb, h in args.grid]
+    fits: dict[tuple[int, str], list[bool]] = {}
     print(f"{'size':<12}{'L':>3}{'envs':>6}{'window ms':>11}{'stream ms':>11}{'ksteps/s':>10}{'/env step':>11}"
           f"{'< 1/3':>7}")
     for name, layers, embed, heads in sizes:
@@ -174,6 +177,11 @@ def bench_inference(args: argparse.Namespace) -> dict[str, float]:
                 out[f"infer_stream_ms_{key}"] = s_ms
                 if ratio is not None:
                     out[f"infer_ratio_{key}"] = ratio
+                    fits.setdefault((seq_len, name), []).append(ratio < 1 / 3)
+    for seq_len in (1, 8):
+        good = [name for (length, name), oks in fits.items() if length == seq_len and all(oks)]
+        print(f"stream under 1/3 of the env step at {' and '.join(map(str, envs))} envs, seq_len {seq_len}: "
+              + (", ".join(good) or "none"))
     return out
 
 

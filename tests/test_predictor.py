@@ -81,10 +81,9 @@ def test_stop_rule_and_selection_on_controlled_losses() -> None:
 
 
 def test_fit_stops_and_keeps_members_by_the_rule() -> None:
-    spec = small(ensemble_size=5, keep=2, n_min=3, n_max=25, lr=1e-2, batch_size=16)
-    reward, report = fit("markovian", spec, n_pairs=80)  # little data: most members overfit, the rule fires
-    epochs = [m.epochs for m in report.members]
-    assert any(m.stopped_early for m in report.members) and spec.n_max in epochs
+    spec = small(ensemble_size=5, keep=2, n_min=3, n_max=15, lr=1e-2, batch_size=16)
+    reward, report = fit("markovian", spec, n_pairs=80)  # little data: members overfit, the rule fires
+    assert any(m.stopped_early for m in report.members)
     for m in report.members:
         assert len(m.train_history) == len(m.val_history) == m.epochs
         assert m.epochs == stop_epoch(m.train_history, m.val_history, spec.n_min, spec.n_max, spec.alpha)
@@ -93,7 +92,11 @@ def test_fit_stops_and_keeps_members_by_the_rule() -> None:
         assert (m.train_loss, m.val_loss) == (m.train_history[-1], m.val_history[-1])
     kept = select_members([m.val_loss for m in report.members], spec.keep)
     assert report.kept == kept and [m.kept for m in report.members] == [i in kept for i in range(5)]
-    assert reward.num_members == 2 and len(set(epochs)) > 1
+    assert reward.num_members == 2
+
+    patient = spec.model_copy(update={"alpha": 1e6, "n_max": 6})  # the rule can never fire: N_max
+    _, report = fit("markovian", patient, n_pairs=80)
+    assert all(m.epochs == 6 and not m.stopped_early for m in report.members)
 
 
 def test_batched_and_one_at_a_time_fits_agree() -> None:

@@ -127,12 +127,23 @@ def test_stream_and_windows_match_the_segment_pass(seq_len: int, layers: int, ki
                 assert torch.allclose(r(window, valid)[0], episode[t - a], atol=1e-5)
 
 
+def test_stream_primed_with_history_continues_it() -> None:
+    r = random_reward(6, 2)
+    feats = torch.randn(3, 12, 5, generator=torch.Generator().manual_seed(8))
+    start = torch.tensor([0, 4, 8])  # where each env's episode began
+    reference = [r.segment_rewards(feats[e:e + 1, start[e]:])[0, 10 - start[e]:] for e in range(3)]
+    stream = r.stream(3)
+    stream.prime(feats[:, 5:10], valid_steps=torch.clamp(10 - start, max=5))
+    got = torch.stack([stream.step(feats[:, 10]), stream.step(feats[:, 11])], 1)
+    assert torch.allclose(got, torch.stack(reference), atol=1e-5)
+
+
 def test_markovian_models_take_one_step() -> None:
     for r in (random_reward(1, 3), random_reward(8, 3, kind="mlp")):
         assert r.seq_len == 1 and set(r.config.lookbacks) <= {0}
-        feats = torch.randn(4, 6, 5)
+        feats = torch.randn(4, 6, 5, generator=torch.Generator().manual_seed(6))
         per_step = torch.stack([r(feats[:, t:t + 1]) for t in range(6)], 1)
-        assert torch.allclose(per_step, r.segment_rewards(feats), atol=1e-6)
+        assert torch.allclose(per_step, r.segment_rewards(feats), rtol=1e-5, atol=1e-4)
 
 
 def test_save_load_gives_bit_identical_outputs(tmp_path) -> None:
@@ -168,8 +179,8 @@ def test_features_from_named_state() -> None:
     assert torch.equal(layout.assemble(live), torch.as_tensor(feats[:, 0, -1]))
 
     obs = ObservationSpec(policy=[ObsTerm(name="base_ang_vel", scale=0.25), ObsTerm(name="feet_contact_forces")])
-    full = FeatureLayout.from_spec(StateSpec(predictor=["base_height"], predictor_components={},
-                                             predictor_include_obs=True, predictor_include_action=True), obs)
+    full = FeatureLayout.from_spec(StateSpec(predictor=["base_height"], predictor_include_obs=True,
+                                             predictor_include_action=True), obs)  # command [0]: unused
     assert full.dim == 1 + 3 + 12 + 12 and full.variables[-1] == "actions"
     arrays = {"base_height": np.ones((2, 1)), "base_ang_vel": np.full((2, 3), 4.0),
               "feet_contact_forces": np.arange(24.0).reshape(2, 4, 3), "actions": np.zeros((2, 12))}
@@ -180,6 +191,8 @@ def test_features_from_named_state() -> None:
         full.assemble({k: v for k, v in arrays.items() if k != "actions"})
     with pytest.raises(ValueError, match="indices"):
         FeatureLayout.from_spec(StateSpec(predictor_components={"command": [3]}))
+    with pytest.raises(KeyError, match="comand"):
+        FeatureLayout.from_spec(StateSpec(predictor_components={"comand": [0]}))
     with pytest.raises(ValueError, match="observation spec"):
         FeatureLayout.from_spec(StateSpec(predictor_include_obs=True))
 

@@ -50,9 +50,8 @@ class FeatureLayout:
                     raise ValueError(f"predictor_components[{name!r}] = {picked}: indices must lie in "
                                      f"0..{var.size - 1} and not be empty")
             entries.append(FeatureEntry(name, None if picked is None else tuple(picked)))
-        unused = set(state.predictor_components) - set(state.predictor)
-        if unused:
-            raise ValueError(f"predictor_components names {sorted(unused)}, which are not in state.predictor")
+        for name in state.predictor_components:
+            describe(name)  # a misspelt name is an error; a real one the predictor does not use is ignored
         if state.predictor_include_obs:
             if observation is None:
                 raise ValueError("predictor_include_obs is set: pass the observation spec")

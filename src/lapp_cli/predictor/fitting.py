@@ -11,10 +11,11 @@
 Members train stacked (``group_size`` members per batched matmul; stopped members leave the stack) or one
 at a time (``group_size=1``).  Member i gets the same init and minibatch order either way, so the two
 modes give the same ensemble up to float rounding.  Default: one at a time on a CPU, all stacked on a GPU.
-Measured on 2 CPU cores, 500 pairs, batch 256 (``benchmarks/bench_predictor.py``): stacking 9 members is
-~1.5-2x *slower* per member-epoch than one at a time, for the paper size and the CPU preset alike — a
-256-pair batch already fills the matmuls, and nine members' activations no longer fit the caches.  Stacking
-pays only where per-call overhead dominates: tiny batches, or a GPU.
+Measured with 1 torch thread, 500 pairs x 24 steps, batch 256, seq_len 8 (``benchmarks/bench_predictor.py``):
+paper size 11.1 s per member-epoch stacked vs 4.0 s one at a time (stacking 2.8x slower: a 256-pair batch
+already fills the matmuls, and nine members' activations, ~6 GB, fall out of every cache); CPU preset
+0.47 vs 0.55 s in one run, 0.46-0.62 vs 0.30-0.49 s in another (a wash within the noise of a shared CPU).
+Stacking pays where per-call overhead dominates: tiny batches, or a GPU.
 """
 
 from __future__ import annotations

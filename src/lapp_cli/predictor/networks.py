@@ -117,11 +117,12 @@ def _norm(x: Tensor, p: Params, name: str) -> Tensor:
 
 
 def _rope_tables(positions: Tensor, head_dim: int) -> tuple[Tensor, Tensor]:
-    """cos/sin (S, head_dim // 2) of the sinusoidal angles pos / 10000^(2i/head_dim)."""
+    """cos/sin (..., head_dim // 2) of the sinusoidal angles pos / 10000^(2i/head_dim), for positions (...).
+    Angles in float64: a step far into an episode keeps the precision of one near its start."""
     half = head_dim // 2
-    inv_freq = 10000.0 ** (-torch.arange(half, dtype=torch.float32, device=positions.device) * 2 / head_dim)
-    angles = positions.to(torch.float32)[:, None] * inv_freq[None, :]
-    return angles.cos(), angles.sin()
+    inv_freq = 10000.0 ** (-torch.arange(half, dtype=torch.float64, device=positions.device) * 2 / head_dim)
+    angles = positions.to(torch.float64).unsqueeze(-1) * inv_freq
+    return angles.cos().float(), angles.sin().float()
 
 
 def _rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
@@ -270,10 +271,7 @@ class TokenStream:
             return forward_tokens(p, cfg, xs.unsqueeze(2))[:, :, 0]
         e, heads = cfg.embed_dim, cfg.heads
         hd, n = e // heads, x.shape[0]
-        half = hd // 2
-        inv_freq = 10000.0 ** (-torch.arange(half, dtype=torch.float64, device=x.device) * 2 / hd)
-        angles = self.pos[envs].double()[:, None] * inv_freq[None, :]
-        cos, sin = angles.cos().float()[:, None], angles.sin().float()[:, None]  # (n, 1, half): over heads
+        cos, sin = (t.unsqueeze(1) for t in _rope_tables(self.pos[envs], hd))  # (n, 1, half): over heads
         h = _linear(xs, p, "embed")
         for k, lb in enumerate(cfg.lookbacks):
             a = _norm(h, p, f"{k}.ln1")

@@ -9,7 +9,9 @@ Rollout use, one token per step (recommended)::
     r_p = stream.step(reward.features(state))   # after env.step, on the state it produced
     stream.reset(done_ids)                       # after those envs were reset
 
-or, with a history buffer kept elsewhere, ``reward(window)`` on (num_envs, seq_len, dim) windows.
+After a refit, ``new.stream(num_envs).prime(last_steps, valid_steps)`` carries the envs' history over.
+Or, with a history buffer kept elsewhere, ``reward(window, valid_steps)`` on (num_envs, seq_len, dim)
+windows (seq_len tokens per env per call: several times the stream's cost for seq_len > 1).
 """
 
 from __future__ import annotations
@@ -166,3 +168,16 @@ class RewardStream:
     def reset(self, ids: Tensor | None = None) -> None:
         """Envs ``ids`` (all when None) start a new episode: their history becomes padding."""
         self._tokens.reset(ids)
+
+    @torch.no_grad()
+    def prime(self, history: Tensor, valid_steps: Tensor | None = None) -> None:
+        """Start from known history (num_envs, S, dim), oldest first, e.g. after swapping in a refitted
+        model mid-episode; ``valid_steps`` (num_envs,) counts the real (same-episode) last steps."""
+        s = history.shape[1]
+        valid = torch.full((self.num_envs,), s) if valid_steps is None else valid_steps.cpu()
+        self.reset()
+        for t in range(s):
+            self.step(history[:, t])
+            not_started = (valid < s - t).nonzero().flatten()  # still before their episode began
+            if len(not_started):
+                self.reset(not_started.to(self.reward.device))
