@@ -7,10 +7,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from backends.mujoco.rotations import from_pitch
+from backends.rotations import from_pitch
 
 if TYPE_CHECKING:
-    from backends.mujoco.streams import EnvStreams
+    from backends.streams import EnvStreams
     from backends.terrain import Terrain
     from lapp_cli.spec.models import ControlSpec, SimSpec, TerminationSpec
 

@@ -23,9 +23,9 @@ from mujoco import batch as mj_batch
 from backends.base import StepResult
 from backends.common import begin_step, draw_spawn, env_rows, start_episodes, terminated, update_previous_step_entries
 from backends.mujoco.model import compile_model, restitution_solref, sensor_index
-from backends.mujoco.rotations import gravity_in_body, rotate, rotate_inverse, rpy
-from backends.mujoco.streams import EnvStreams
 from backends.robots import Robot, load_robot
+from backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
+from backends.streams import EnvStreams
 from backends.terrain import build_terrain
 from lapp_cli.state import STATE_VARIABLES
 

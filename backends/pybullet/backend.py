@@ -42,13 +42,13 @@ import torch
 from backends.base import StepResult
 from backends.common import begin_step, draw_spawn, env_rows, start_episodes, terminated, update_previous_step_entries
 from backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, default_pose
-from backends.mujoco.rotations import gravity_in_body, rotate, rotate_inverse, rpy
-from backends.mujoco.streams import EnvStreams
 from backends.pybullet.frames import InertialFrame, wxyz_to_xyzw, xyzw_to_wxyz
 from backends.pybullet.support import check_supported
 from backends.pybullet.terrain import ROBOT_GROUP, TERRAIN_GROUP, add_terrain
 from backends.pybullet.urdf import VELOCITY_LIMIT, build_urdf
 from backends.robots import Robot, load_robot
+from backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
+from backends.streams import EnvStreams
 from backends.terrain import build_terrain
 from lapp_cli.state import STATE_VARIABLES
 

@@ -3,14 +3,14 @@
 PyBullet reports and resets a floating base by the pose of its inertial frame (the centre of mass, turned
 by the inertial orientation) and the velocity of the centre of mass.  MuJoCo's free joint is the link frame
 with the velocity of the link origin.  These vectorised helpers convert between the two (numpy, quaternions
-w x y z as in ``backends.mujoco.rotations``; PyBullet's own order x y z w only at the API boundary).
+w x y z as in ``backends.rotations``; PyBullet's own order x y z w only at the API boundary).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from backends.mujoco.rotations import rotate
+from backends.rotations import rotate
 
 
 def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
