@@ -156,6 +156,8 @@ class Trainer:
         self.last_report: Any = None
         self.last_batch: Any = None
         self.writer = None
+        self._next_pair_id = 0  # run-unique pair ids (the label cache and resume key on them)
+        self._relabel_on_resume = False  # a checkpoint was written while a relabel job was running
 
     # ------------------------------------------------------------------ setup
     def _make_labeller(self) -> None:
@@ -195,8 +197,7 @@ class Trainer:
 
     def _with_fresh_ids(self, pairs: PairSet) -> PairSet:
         """Stable, run-unique pair ids (the label cache and resume key on them)."""
-        start = 0 if self.dataset is None or len(self.dataset) == 0 else int(self.dataset.pair_id.max()) + 1
-        start = max(start, getattr(self, "_next_pair_id", 0))
+        start = self._next_pair_id
         pairs.pair_id = np.arange(start, start + len(pairs), dtype=np.int64)
         self._next_pair_id = start + len(pairs)
         return pairs
@@ -271,7 +272,7 @@ class Trainer:
                 PairSet.concat(pending).save(tmp / "pending.npz")
             state = {"torch_rng": torch.get_rng_state(), "numpy_rng": self.rng.bit_generator.state,
                      "python_rng": random.getstate(), "totals": self.totals.__dict__,
-                     "next_pair_id": getattr(self, "_next_pair_id", 0), "inflight": self.inflight is not None}
+                     "next_pair_id": self._next_pair_id, "inflight": self.inflight is not None}
             atomic_write(tmp / "trainer.pt", lambda fh: torch.save(state, fh))
 
         meta = {"task": self.spec.task.name, "env_steps": self.totals.env_steps, "refits": self.totals.refits,
@@ -317,7 +318,7 @@ class Trainer:
         try:
             if self.pref_enabled and self.pref_listener is not None and self.pref_listener.model is None:
                 self.initial_dataset()
-            if getattr(self, "_relabel_on_resume", False) and self.pending:
+            if self._relabel_on_resume and self.pending:
                 self._launch_relabel(self.iteration)  # the job a kill interrupted; cached labels cost nothing
             while self.iteration + 1 < total and not stop.requested:
                 self._one_iteration(self.iteration + 1)

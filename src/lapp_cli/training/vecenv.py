@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 from rsl_rl.env import VecEnv
@@ -12,8 +12,8 @@ if TYPE_CHECKING:
     from lapp_cli.env import TaskEnv
 
 
-class PreferenceTerm:
-    """Anything that gives r_p (num_envs,) for the step the listeners just saw."""
+class PreferenceTerm(Protocol):
+    """Anything that gives r_p (num_envs,) for the step the env's listeners just saw."""
 
     beta: float
 
