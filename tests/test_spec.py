@@ -155,9 +155,9 @@ def test_api_key_is_never_accepted_as_the_variable_name(task_dir: Path) -> None:
 
 
 def test_resolved_spec_round_trips_and_redacts_secrets(tmp_path: Path) -> None:
-    spec = load_task(TASKS / "bounding.toml", ["llm.extra={api_key = 'secret-value', top_p = 0.9}"])
+    spec = load_task(TASKS / "bounding.toml", ["llm.extra={api_key = 'hunter2', top_p = 0.9}"])
     text = dumps_toml(spec)
-    assert "secret-value" not in text and "<redacted>" in text
+    assert "hunter2" not in text and "<redacted>" in text
     assert resolved_dict(spec)["llm"]["extra"]["top_p"] == 0.9
     # The resolved spec is itself a valid, complete task file.
     out = write(tmp_path / "resolved.toml", text)

@@ -85,20 +85,20 @@ def test_baseline_and_ablations_run(tmp_path: Path, extra: list[str]) -> None:
 
 
 def test_loop_labels_through_litellm_over_http(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    secret = "sk-loopback-secret-0123456789abcdef"
-    monkeypatch.setenv("LAPP_TEST_KEY", secret)
+    fake_key = "sk-loopback-fake_key-0123456789abcdef"
+    monkeypatch.setenv("LAPP_TEST_KEY", fake_key)
     with LoopbackServer() as server:
         trainer = make_trainer(tmp_path, "train.iterations=4", "llm.labeller=openai/test-model",
                                f"llm.api_base={server.url!r}", "llm.api_key_env=LAPP_TEST_KEY", "llm.samples=3",
                                f"llm.cache={str(tmp_path / 'cache')!r}")
         trainer.train()
         assert len(server.requests) > 0
-        assert all(auth == f"Bearer {secret}" for auth in server.authorization)
+        assert all(auth == f"Bearer {fake_key}" for auth in server.authorization)
     assert trainer.totals.pairs_labelled == 24 + 2 * 4
     assert trainer.last_batch.agreement is not None  # scripted teacher scored beside the LLM
     for path in [*tmp_path.rglob("*")]:
         if path.is_file():
-            assert secret.encode() not in path.read_bytes(), path
+            assert fake_key.encode() not in path.read_bytes(), path
 
 
 def _wait_for(path: Path, timeout: float) -> None:
