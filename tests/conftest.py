@@ -10,6 +10,17 @@ ROOT = Path(__file__).resolve().parents[1]
 TASKS = ROOT / "tasks"
 LAPP = shutil.which("lapp", path=str(Path(sys.executable).parent)) or "lapp"
 
+# Small but real training settings: every stage of the loop runs (initial labels, refits, FIFO turnover,
+# PPO updates, checkpoints) in seconds.
+SMALL = [
+    "sim.num_envs=16", "train.iterations=6", "train.save_interval=2",
+    "preference.initial_pairs=24", "preference.dataset_size=28", "preference.relabel_interval=2",
+    "preference.pairs_per_iteration=2", "preference.layers=1", "preference.embed_dim=16", "preference.heads=2",
+    "preference.ensemble_size=3", "preference.keep=2", "preference.n_min=2", "preference.n_max=4",
+    "preference.background=false", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]",
+    "ppo.num_steps_per_env=12", "ppo.num_mini_batches=2",
+]
+
 
 @pytest.fixture
 def task_dir(tmp_path: Path) -> Path:

@@ -15,19 +15,10 @@ from lapp_cli.spec import SpecError, load_task
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
 
-from .conftest import TASKS
+from .conftest import SMALL, TASKS
 
 torch.set_num_threads(1)
 TASK_FILES = sorted(TASKS.glob("*.toml"))
-# tests/test_training.py's SMALL overrides: small but real, every stage of the loop runs
-SMALL = [
-    "sim.num_envs=16", "train.iterations=6", "train.save_interval=2",
-    "preference.initial_pairs=24", "preference.dataset_size=28", "preference.relabel_interval=2",
-    "preference.pairs_per_iteration=2", "preference.layers=1", "preference.embed_dim=16", "preference.heads=2",
-    "preference.ensemble_size=3", "preference.keep=2", "preference.n_min=2", "preference.n_max=4",
-    "preference.background=false", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]",
-    "ppo.num_steps_per_env=12", "ppo.num_mini_batches=2",
-]
 
 
 def test_every_task_terrain_is_supported() -> None:

@@ -20,17 +20,7 @@ from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
 from lapp_cli.training.rundir import RunDir
 
-from .conftest import LAPP, ROOT, TASKS
-
-# Small but real: every stage runs (initial labels, refits, FIFO turnover, PPO updates, checkpoints).
-SMALL = [
-    "sim.num_envs=16", "train.iterations=6", "train.save_interval=2",
-    "preference.initial_pairs=24", "preference.dataset_size=28", "preference.relabel_interval=2",
-    "preference.pairs_per_iteration=2", "preference.layers=1", "preference.embed_dim=16", "preference.heads=2",
-    "preference.ensemble_size=3", "preference.keep=2", "preference.n_min=2", "preference.n_max=4",
-    "preference.background=false", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]",
-    "ppo.num_steps_per_env=12", "ppo.num_mini_batches=2",
-]
+from .conftest import LAPP, ROOT, SMALL, TASKS
 
 
 def make_trainer(tmp_path: Path, *extra: str, task: str = "plane.toml") -> Trainer:
