@@ -32,8 +32,9 @@ class SegmentListener:
 class PreferenceListener:
     """r_p of each step from the current predictor, one token per env and step (cached history).
 
-    Swapping in a refit predictor starts fresh histories: for the next seq_len - 1 steps the windows are
-    padded as at an episode start. Before the first predictor exists r_p is 0.
+    The last seq_len - 1 raw feature rows of every env are kept, so a refit predictor swapped in mid-episode
+    starts from the real history (``RewardStream.prime``) rather than from padding. Before the first
+    predictor exists r_p is 0.
     """
 
     def __init__(self, num_envs: int, beta: float) -> None:
@@ -42,20 +43,32 @@ class PreferenceListener:
         self.model: PreferenceReward | None = None
         self._stream = None
         self._last = torch.zeros(num_envs)
+        self._history: Tensor | None = None  # (num_envs, seq_len - 1, dim), oldest first
+        self._valid = torch.zeros(num_envs, dtype=torch.long)  # real steps of this episode in the history
         self.seconds = 0.0  # wall time spent computing r_p
 
     def set_model(self, model: PreferenceReward) -> None:
-        self.model = model
-        self._stream = model.stream(self.num_envs)
+        stream = model.stream(self.num_envs)
+        keep = model.seq_len - 1
+        if keep > 0 and self._history is not None and self._history.shape[2] == model.input_dim:
+            stream.prime(self._history[:, -keep:], self._valid.clamp(max=keep))
+        self.model, self._stream = model, stream
 
     def on_step(self, state: dict[str, Tensor], dones: Tensor) -> None:
         if self.model is None or self._stream is None:
             return
         start = time.perf_counter()
-        self._last = self._stream.step(self.model.features(state)).to("cpu")
+        features = torch.as_tensor(self.model.features(state))
+        self._last = self._stream.step(features).to("cpu")
+        keep = self.model.seq_len - 1
+        if keep > 0:
+            row = features.detach().to("cpu", torch.float32).unsqueeze(1)
+            self._history = row if self._history is None else torch.cat([self._history, row], 1)[:, -keep:]
+            self._valid = (self._valid + 1).clamp(max=keep)
         self.seconds += time.perf_counter() - start
 
     def on_reset(self, ids: Tensor) -> None:
+        self._valid[ids] = 0
         if self._stream is not None:
             self._stream.reset(ids)
 
