@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from lapp_cli.pairs import PairSet
-from lapp_cli.predictor import fit_pairs
+from lapp_cli.predictor import PreferenceReward, fit_pairs
 from lapp_cli.spec.models import PreferenceSpec, StateSpec
 from lapp_cli.training.preference import PreferenceListener
 
@@ -14,7 +14,7 @@ STATE = StateSpec(predictor=["base_lin_vel", "feet_contacts"], predictor_compone
 SIZE = {"base_lin_vel": 3, "feet_contacts": 4}
 
 
-def fitted(seed: int):  # noqa: ANN201 - a PreferenceReward
+def fitted(seed: int) -> PreferenceReward:
     rng = np.random.default_rng(seed)
     segments = {k: rng.normal(size=(40, 2, 12, n)).astype(np.float32) for k, n in SIZE.items()}
     pairs = PairSet.new(segments)
