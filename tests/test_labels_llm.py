@@ -162,7 +162,8 @@ def test_the_budget_cap_holds_and_a_resumed_run_pays_only_the_rest(spec: TaskSpe
     spec.llm = spec.llm.model_copy(update={"max_cost_usd": cap, "concurrency": 8})
     labeller = make_labeller(spec)
     batch = labeller.label(pairs)
-    assert len(server.requests) == 2 and batch.counts.requests == 2
+    # every request the server saw is one of the two the cap allows, or a counted retry of one of them
+    assert batch.counts.requests == 2 and len(server.requests) == 2 + batch.counts.retries
     assert labeller.spent_usd <= cap and batch.cost_usd <= cap
     assert batch.budget_hit and batch.counts.budget_skipped == 3
     assert int((~np.isnan(batch.label)).sum()) == 10 and batch.counts.dropped == 15
@@ -178,7 +179,8 @@ def test_the_budget_cap_holds_and_a_resumed_run_pays_only_the_rest(spec: TaskSpe
     spec.llm = spec.llm.model_copy(update={"max_cost_usd": 5.0})
     before = len(server.requests)
     resumed = make_labeller(spec).label(pairs)
-    assert len(server.requests) - before == 3 and resumed.counts.cache_hits == 2 * 15
+    assert len(server.requests) - before == 3 + resumed.counts.retries and resumed.counts.requests == 3
+    assert resumed.counts.cache_hits == 2 * 15
     assert not np.isnan(resumed.label).any()
 
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
+import sqlite3
 import subprocess
 import time
 from pathlib import Path
@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from lapp_cli.labels.cache import cache_key
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.spec import load_task
@@ -126,7 +127,13 @@ def test_sigkill_then_resume_restores_state_and_pays_nothing_twice(tmp_path: Pat
         run = RunDir(run_dirs[0].parent.parent)
         checkpoint = run.latest_checkpoint()
         assert checkpoint is not None and int(checkpoint.name) >= 5
-        paid_before = [json.dumps(r["messages"]) for r in server.requests]
+        paid_before = len(server.requests)
+        # Replies received before the kill are in the cache; a request still in flight at the kill never
+        # got its reply and is legitimately asked again.
+        db = sqlite3.connect(cache / "replies.sqlite")
+        cached_before = {row[0] for row in db.execute("SELECT key FROM replies")}
+        db.close()
+        assert cached_before
 
         # Restore into a fresh trainer and compare with the files on disk.
         spec = load_task(run.spec_file)
@@ -156,6 +163,7 @@ def test_sigkill_then_resume_restores_state_and_pays_nothing_twice(tmp_path: Pat
         assert out.returncode == 0, out.stderr + out.stdout
         assert f"continuing at iteration {int(checkpoint.name) + 1}" in out.stdout
         assert run.latest_checkpoint().name == f"{done:06d}"
-        resumed = [json.dumps(r["messages"]) for r in server.requests[len(paid_before):]]
+        resumed = server.requests[paid_before:]
         assert resumed, "the resumed run labelled nothing"
-        assert not set(resumed) & set(paid_before), "a paid request was sent twice"
+        asked = {cache_key("openai/test-model", r["messages"], i) for r in resumed for i in range(r.get("n", 1))}
+        assert not asked & cached_before, "a reply already paid for and cached was requested again"
