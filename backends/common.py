@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from backends.base import StepResult
 from backends.rotations import from_pitch
 
 if TYPE_CHECKING:
@@ -127,3 +129,31 @@ def begin_step(state: dict[str, np.ndarray], actions: Any, control: ControlSpec,
     state["last_base_rpy"][:] = state["base_rpy"]
     state["last_projected_gravity"][:] = state["projected_gravity"]
     last_joint_vel[:] = state["joint_vel"]
+
+
+def finish_step(state: dict[str, np.ndarray], failed: np.ndarray, termination: TerminationSpec,
+                episode_step: np.ndarray, max_episode_length: int, resample_steps: int,
+                sample_commands: Callable[[np.ndarray], None]) -> StepResult:
+    """Terminations, time-outs and command resampling at the end of a policy step; invalid physics
+    (``failed``) terminates those envs and is zeroed so rewards and observations stay finite until reset."""
+    import torch
+
+    nan_resets = int(failed.sum())
+    if nan_resets:
+        for arr in state.values():
+            np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    ended = terminated(termination, state) | failed
+    time_outs = (episode_step >= max_episode_length) & ~ended
+    due = np.flatnonzero((episode_step % resample_steps == 0) & ~ended & ~time_outs)
+    if len(due):
+        sample_commands(due)
+    return StepResult(terminated=torch.from_numpy(ended), time_outs=torch.from_numpy(time_outs),
+                      info={"nan_resets": nan_resets})
+
+
+def ground_height_tensor(terrain: Terrain, x: Any, y: Any) -> Any:
+    """``Terrain.height`` for torch tensors (the Backend protocol's ``ground_height``)."""
+    import torch
+
+    h = terrain.height(np.asarray(x.detach().cpu().numpy()), np.asarray(y.detach().cpu().numpy()))
+    return torch.from_numpy(h.astype(np.float32))

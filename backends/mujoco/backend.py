@@ -21,7 +21,15 @@ import torch
 from mujoco import batch as mj_batch
 
 from backends.base import StepResult
-from backends.common import begin_step, draw_spawn, env_rows, start_episodes, terminated, update_previous_step_entries
+from backends.common import (
+    begin_step,
+    draw_spawn,
+    env_rows,
+    finish_step,
+    ground_height_tensor,
+    start_episodes,
+    update_previous_step_entries,
+)
 from backends.mujoco.model import compile_model, restitution_solref, sensor_index
 from backends.robots import Robot, load_robot
 from backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
@@ -169,21 +177,11 @@ class MujocoBackend:
         self._read(everyone)
         failed |= self._exploded()
         self._bookkeep()
-        nan_resets = int(failed.sum())
-        if nan_resets:
-            for arr in s.values():  # keep rewards and observations finite until the caller resets them
-                np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        terminated = self._terminated() | failed
-        time_outs = (self.episode_step >= self.max_episode_length) & ~terminated
-        due = np.flatnonzero((self.episode_step % self._resample_steps == 0) & ~terminated & ~time_outs)
-        if len(due):
-            self._sample_commands(due)
-        return StepResult(terminated=torch.from_numpy(terminated), time_outs=torch.from_numpy(time_outs),
-                          info={"nan_resets": nan_resets})
+        return finish_step(s, failed, self.sim.termination, self.episode_step, self.max_episode_length,
+                           self._resample_steps, self._sample_commands)
 
     def ground_height(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        h = self.terrain.height(np.asarray(x.detach().cpu().numpy()), np.asarray(y.detach().cpu().numpy()))
-        return torch.from_numpy(h.astype(np.float32))
+        return ground_height_tensor(self.terrain, x, y)
 
     def close(self) -> None:
         self.batch = None  # type: ignore[assignment]
@@ -320,9 +318,6 @@ class MujocoBackend:
         update_previous_step_entries(s, self._last_joint_vel, self._last_contact, dt)
         self.episode_step += 1
         s["time"][:, 0] = self.episode_step * dt
-
-    def _terminated(self) -> np.ndarray:
-        return terminated(self.sim.termination, self._np)
 
     def __repr__(self) -> str:
         return (f"MujocoBackend(robot={self.robot.name!r}, terrain={self.terrain.kind!r}, "
