@@ -102,7 +102,7 @@ def tasks_show(
 def tasks_validate(
     files: Annotated[list[Path], typer.Argument(help="Task TOML files.")],
 ) -> None:
-    """Validate task files; exit 2 on the first file with a problem, naming the file and key."""
+    """Validate task files; exit 2 if any has a problem, naming the file and dotted key of each."""
     from lapp_cli.spec import load_task
 
     bad = 0
@@ -110,7 +110,7 @@ def tasks_validate(
         try:
             load_task(path)
         except SpecError as exc:
-            _console(stderr=True).print(f"[red]error[/red]: {exc}", soft_wrap=True)
+            print_error(exc)
             bad += 1
         else:
             _console().print(f"[green]ok[/green] {path}")
@@ -313,9 +313,19 @@ def export(
     raise typer.Exit(run_export(run, format_, _console(), out=out, checkpoint=checkpoint))
 
 
+def print_error(exc: SpecError) -> None:
+    """One line per problem on stderr.  The text is printed as plain text, never as rich markup: paths and
+    messages may contain brackets ("[/x]", "[state]")."""
+    from rich.text import Text
+
+    console = _console(stderr=True)
+    for line in exc.lines():
+        console.print(Text("error", style="red") + Text(f": {line}"), soft_wrap=True)
+
+
 def main() -> None:
     try:
         app()
     except SpecError as exc:
-        _console(stderr=True).print(f"[red]error[/red]: {exc}", soft_wrap=True)
+        print_error(exc)
         sys.exit(2)

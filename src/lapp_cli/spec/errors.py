@@ -1,14 +1,35 @@
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 
 class SpecError(Exception):
-    """A problem with a task file: names the file, the dotted key and what was expected."""
+    """Bad input (a task file, a flag, a run folder's file): names the file, the dotted key and what was
+    expected.  The CLI prints one line per problem and exits 2.
+
+    Several problems found in one pass travel together: ``SpecError.many(errors)``; ``problems`` lists them
+    (a single error lists itself)."""
 
     def __init__(self, file: str | Path | None, key: str | None, message: str) -> None:
         self.file = str(file) if file is not None else None
         self.key = key
         self.message = message
+        self.problems: list[SpecError] = [self]
         where = ": ".join(part for part in (self.file, key) if part)
         super().__init__(f"{where}: {message}" if where else message)
+
+    @classmethod
+    def many(cls, errors: Sequence[SpecError]) -> SpecError:
+        """One error carrying every problem of ``errors`` (flattened, in order); str() has one per line."""
+        flat = [p for e in errors for p in e.problems]
+        if len(flat) == 1:
+            return flat[0]
+        first = flat[0]
+        combined = cls(first.file, first.key, first.message)
+        combined.problems = flat
+        combined.args = ("\n".join(str(p) for p in flat),)
+        return combined
+
+    def lines(self) -> list[str]:
+        return [str(p) for p in self.problems]

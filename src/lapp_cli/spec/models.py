@@ -222,6 +222,11 @@ class LlmSpec(Strict):
     backoff_max_s: float = Field(60.0, gt=0, description="longest wait between retries, Retry-After included")
     max_cost_usd: float = Field(5.0, ge=0)
     on_budget: Literal["continue", "stop"] = "continue"
+    on_failure: Literal["continue", "stop"] = Field(
+        "continue", description="after max_failed_rounds labelling rounds in a row without one usable label: "
+        "'continue' trains on with the current predictor (and warns), 'stop' checkpoints and exits")
+    max_failed_rounds: int = Field(3, ge=1, description="consecutive failed labelling rounds before the run "
+                                   "warns (on_failure = 'continue') or stops (on_failure = 'stop')")
     price_input_per_mtok: float | None = Field(None, ge=0)
     price_output_per_mtok: float | None = Field(None, ge=0)
     cache: str = "~/.cache/lapp/llm"
