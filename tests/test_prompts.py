@@ -11,12 +11,21 @@ import numpy as np
 import pytest
 
 from lapp_cli.pairs import PairSet
-from lapp_cli.prompts import PromptBuilder, count_tokens, fmt_compact, serialize_segment
-from lapp_cli.spec import TaskSpec, load_task
+from lapp_cli.prompts import (
+    FILLERS,
+    PLACEHOLDERS,
+    PromptBuilder,
+    count_tokens,
+    fmt_compact,
+    serialize_segment,
+    template_problems,
+)
+from lapp_cli.spec import SpecError, TaskSpec, load_task
 from lapp_cli.spec.models import LlmVar
 from lapp_cli.state import STATE_VARIABLES, describe
 
-ROOT = Path(__file__).resolve().parents[1]
+from .conftest import LAPP, ROOT
+
 TASK_NAMES = ["plane", "stairs", "obstacles", "slope", "wave", "bounding", "cadence_high", "cadence_low", "jump",
               "backflip"]
 
@@ -127,3 +136,55 @@ def test_importing_the_labelling_modules_stays_light() -> None:
             "heavy = [m for m in ('litellm', 'torch', 'mujoco') if m in sys.modules]; "
             "assert not heavy, heavy")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+BAD_TEMPLATE = """<!-- a comment
+over three lines -->
+{{variables}}
+Say {{foo}} about {{var:feet_heights}}.
+{{variables} }
+fine: {{ pairs_per_prompt }} and {{var:base_height}}
+unclosed {{ here
+"""
+
+
+def test_template_placeholders_are_checked_with_the_task(task_dir: Path) -> None:
+    template = task_dir.parent / "prompts" / "bad.md"
+    template.write_text(BAD_TEMPLATE)
+    task = task_dir / "t.toml"
+    task.write_text('[task]\nname = "t"\nextends = "plane.toml"\n[prompt]\ntemplate = "prompts/bad.md"\n')
+    with pytest.raises(SpecError) as err:
+        load_task(task)
+    found = [(p.file, p.message.split(";")[0]) for p in err.value.problems]
+    assert found == [(f"{template}:4", "unknown placeholder {{foo}}"),
+                     (f"{template}:4", "{{var:feet_heights}} names 'feet_heights', which is not in [state].llm "
+                                       "(command, base_lin_vel, base_ang_vel, base_height, base_rpy, feet_contacts)"
+                                       ": the model never sees it"),
+                     (f"{template}:5", "malformed placeholder '{{variables} }'"),
+                     (f"{template}:7", "unclosed placeholder (no '}}') '{{ here'")]
+    assert "known: {{variables}}, {{data_format}}" in err.value.problems[0].message
+    out = subprocess.run([LAPP, "tasks", "validate", str(task)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stderr.count("\n") == 4 and f"error: {template}:4: unknown" in out.stderr
+    # train fails before it creates anything
+    runs = task_dir.parent / "runs"
+    out = subprocess.run([LAPP, "train", str(task), "--run-dir", str(runs)], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr and not runs.exists()
+    template.write_text("no placeholder at all <!-- never closed\n")
+    with pytest.raises(SpecError) as err:
+        load_task(task)
+    assert [(p.file, p.message.split(" (")[0]) for p in err.value.problems] == [
+        (str(template), "no {{variables}} placeholder"), (f"{template}:1", "unclosed comment '<!--'")]
+
+
+def test_placeholder_names_have_one_source() -> None:
+    """The README's table, validation and rendering agree on the names: PLACEHOLDERS is derived from the
+    fillers that rendering uses."""
+    table = [line for line in (ROOT / "prompts" / "README.md").read_text().splitlines() if line.startswith("| `{{")]
+    documented = {name for line in table for name in re.findall(r"\{\{([a-z_:A-Z]+)\}\}", line.split("|")[1])}
+    assert documented == set(PLACEHOLDERS)
+    spec = load_task(ROOT / "tasks" / "plane.toml")
+    every = " ".join(f"{{{{{name}}}}}" for name in FILLERS) + " {{var:base_height}}"
+    assert template_problems(every, [v.name for v in spec.state.llm]) == []
+    system = PromptBuilder(spec, template=every).system(3)
+    assert "{{" not in system and "0 and 2.2 m/s" in system and "[0, 1, 1]" in system

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import pytest
 
 from lapp_cli.spec import SpecError, load_task, resolved_dict
-from lapp_cli.spec.loader import dumps_toml, parse_override
+from lapp_cli.spec.loader import check_sendable, dumps_toml, parse_override
 
-from .conftest import TASKS
+from .conftest import LAPP, TASKS
 
 
 def write(path: Path, text: str) -> Path:
@@ -162,7 +163,7 @@ def test_resolved_spec_round_trips_and_redacts_secrets(tmp_path: Path) -> None:
     # The resolved spec is itself a valid, complete task file.
     out = write(tmp_path / "resolved.toml", text)
     (tmp_path / "prompts").mkdir()
-    (tmp_path / "prompts" / "bounding.md").write_text("x")
+    (tmp_path / "prompts" / "bounding.md").write_text("{{variables}}")
     again = load_task(out)
     assert again.model_dump(exclude={"llm", "task"}) == spec.model_dump(exclude={"llm", "task"})
     assert again.task.name == spec.task.name and again.task.extends is None
@@ -174,3 +175,38 @@ def test_pybullet_support_is_checked_at_validation() -> None:
     with pytest.raises(SpecError, match="not supported on pybullet") as err:
         load_task(TASKS / "plane.toml", ["sim.backend=pybullet", "sim.robot=menagerie:unitree_go2"])
     assert err.value.key == "sim.robot"
+
+
+URL = "https://user:PASS1@llm.example.com:8443/v1?api-key=QKEY2&model=m&X-Amz-Signature=SIG3#access_token=FRAG4"
+
+
+def test_credentials_in_api_base_are_redacted_everywhere_a_spec_is_shown() -> None:
+    spec = load_task(TASKS / "plane.toml", [f"llm.api_base={URL}", "llm.extra={headers = {apiKey = 'HDR5'}}"])
+    assert spec.llm.api_base == URL  # the run itself uses the real URL
+    text = dumps_toml(spec)
+    assert not any(s in text for s in ("PASS1", "QKEY2", "SIG3", "FRAG4", "HDR5", "user")), text
+    assert ('api_base = "https://<redacted>@llm.example.com:8443/v1?api-key=<redacted>&model=m'
+            '&X-Amz-Signature=<redacted>#access_token=<redacted>"') in text
+    out = subprocess.run([LAPP, "tasks", "show", "plane", "--resolved", "--set", f"llm.api_base={URL}"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "llm.example.com:8443/v1" in out.stdout
+    assert not any(s in out.stdout for s in ("PASS1", "QKEY2", "SIG3", "FRAG4"))
+    plain = "http://127.0.0.1:8000/v1?model=m"  # nothing secret: unchanged
+    assert resolved_dict(load_task(TASKS / "plane.toml", [f"llm.api_base={plain}"]))["llm"]["api_base"] == plain
+    for path in TASKS.glob("*.toml"):  # no ordinary key is taken for a secret
+        assert "<redacted>" not in dumps_toml(load_task(path)), path
+
+
+def test_a_redacted_spec_reloads_but_refuses_to_send_the_marker(tmp_path: Path) -> None:
+    """A run's spec.toml has no credential: eval/play/export reload it; an LLM request must not go out with
+    '<redacted>' in it, so check_sendable names every such key in one line each."""
+    spec = load_task(TASKS / "plane.toml", [f"llm.api_base={URL}", "llm.extra={api_key = 'hunter2'}"])
+    (tmp_path / "prompts").mkdir()
+    (tmp_path / "prompts" / "plane.md").write_text("{{variables}}")
+    again = load_task(write(tmp_path / "spec.toml", dumps_toml(spec)))
+    with pytest.raises(SpecError) as err:
+        check_sendable(again)
+    assert [p.key for p in err.value.problems] == ["llm.api_base", "llm.extra.api_key"]
+    assert "redacted when the spec was saved" in err.value.problems[0].message
+    check_sendable(spec)  # the original spec holds the credential: nothing to say
+    check_sendable(load_task(tmp_path / "spec.toml", [f"llm.api_base={URL}", "llm.extra={}"]))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -33,8 +33,6 @@ if TYPE_CHECKING:
 Style = Literal["compact", "verbose"]
 PLACEHOLDER = re.compile(r"\{\{\s*([a-z_]+)(?::([A-Za-z0-9_]+))?\s*\}\}")
 COMMENT = re.compile(r"<!--.*?-->\s*", re.DOTALL)
-PLACEHOLDERS = ("variables", "data_format", "var:NAME", "segment_length", "segment_seconds", "step_seconds",
-                "pairs_per_prompt", "reply_example", "command_vx_range", "task_description")
 # The model whose tokenizer and prices stand in when the labeller is not an LLM (the paper's model).
 REFERENCE_MODEL = "gpt-4o-mini"
 
@@ -189,6 +187,74 @@ def reply_example(n: int) -> str:
     return "[" + ", ".join(str(pattern[i % len(pattern)]) for i in range(n)) + "]"
 
 
+@dataclass(frozen=True)
+class _Fill:
+    """What a placeholder is filled from: one system message's settings."""
+
+    spec: TaskSpec
+    llm_vars: Sequence[LlmVar]
+    style: Style
+    n_pairs: int
+    T: int
+    dt: float
+
+
+# The one list of placeholder names: rendering fills these in, validation (``template_problems``) accepts them.
+FILLERS: dict[str, Callable[[_Fill], str]] = {
+    "variables": lambda f: describe_variables(f.llm_vars, f.T, f.style),
+    "data_format": lambda f: describe_format(f.llm_vars, f.T, f.style),
+    "segment_length": lambda f: str(f.T),
+    "segment_seconds": lambda f: f"{f.T * f.dt:.3g}",
+    "step_seconds": lambda f: f"{f.dt:.3g}",
+    "pairs_per_prompt": lambda f: str(f.n_pairs),
+    "reply_example": lambda f: reply_example(f.n_pairs),
+    "command_vx_range": lambda f: "{:g} and {:g} m/s".format(*f.spec.sim.commands.lin_vel_x),
+    "task_description": lambda f: f.spec.task.description,
+}
+VAR = "var"  # {{var:NAME}}: the displayed name of a state variable in [state].llm
+PLACEHOLDERS = (*FILLERS, f"{VAR}:NAME")
+REQUIRED = "variables"
+
+
+def template_problems(raw: str, shown: Collection[str]) -> list[tuple[int, str]]:
+    """Every placeholder of template text ``raw`` that rendering would reject, as (line in the file, problem);
+    line 0 = the whole file.  ``shown`` = the state names in [state].llm (what ``{{var:NAME}}`` may name)."""
+    problems: list[tuple[int, str]] = []
+    # Comments are blanked, not removed, so the offsets (and line numbers) stay those of the file.
+    text = COMMENT.sub(lambda m: re.sub(r"[^\n]", " ", m.group(0)), raw)
+
+    def line_of(offset: int) -> int:
+        return text.count("\n", 0, offset) + 1
+
+    if "<!--" in text:
+        problems.append((line_of(text.index("<!--")), "unclosed comment '<!--' (end it with '-->')"))
+    found: set[str] = set()
+    for match in PLACEHOLDER.finditer(text):
+        key, arg = match.group(1), match.group(2)
+        line = line_of(match.start())
+        if key == VAR and arg is not None:
+            if arg not in shown:
+                problems.append((line, f"{{{{{VAR}:{arg}}}}} names {arg!r}, which is not in [state].llm "
+                                 f"({', '.join(shown) or 'empty'}): the model never sees it"))
+        elif key not in FILLERS or arg is not None:
+            problems.append((line, f"unknown placeholder {match.group(0)}; known: "
+                             + ", ".join(f"{{{{{p}}}}}" for p in PLACEHOLDERS)))
+        found.add(key)
+    rest = PLACEHOLDER.sub(lambda m: " " * len(m.group(0)), text)
+    for match in re.finditer(r"\{\{", rest):
+        if match.start() > 0 and rest[match.start() - 1] == "{":
+            continue  # one run of braces is one problem
+        line_end = rest.find("\n", match.start())
+        snippet = rest[match.start():line_end if line_end >= 0 else len(rest)]
+        close = snippet.find("}}")
+        snippet = (snippet[:close + 2] if close >= 0 else snippet).strip()[:40]
+        what = "malformed placeholder" if "}" in snippet else "unclosed placeholder (no '}}')"
+        problems.append((line_of(match.start()), f"{what} {snippet!r}; write {{{{name}}}} or {{{{{VAR}:NAME}}}}"))
+    if REQUIRED not in found:
+        problems.append((0, f"no {{{{{REQUIRED}}}}} placeholder (required: it lists the data the model sees)"))
+    return sorted(problems, key=lambda p: p[0])
+
+
 class PromptBuilder:
     """Renders a task's prompts. ``style`` defaults to the TOML's ``prompt.serialization``."""
 
@@ -196,10 +262,12 @@ class PromptBuilder:
         self.spec = spec
         self.style: Style = style or spec.prompt.serialization
         raw = template if template is not None else template_path(spec).read_text(encoding="utf-8")
-        self.template = COMMENT.sub("", raw).strip() + "\n"
         self.llm_vars = list(spec.state.llm)
-        if "{{variables}}" not in self.template.replace(" ", ""):
-            raise ValueError("prompt template has no {{variables}} placeholder")
+        problems = template_problems(raw, [v.name for v in self.llm_vars])
+        if problems:  # a task file's template was checked by load_task; this catches a template given here
+            raise ValueError("prompt template: " + "; ".join(f"line {line}: {msg}" if line else msg
+                                                             for line, msg in problems))
+        self.template = COMMENT.sub("", raw).strip() + "\n"
         self._system: dict[tuple[int, int, float], str] = {}
 
     def system(self, n_pairs: int, segment_length: int | None = None, dt: float | None = None) -> str:
@@ -212,36 +280,13 @@ class PromptBuilder:
 
     def _render(self, n_pairs: int, T: int, dt: float) -> str:
         shown = {v.name: display_name(v) for v in self.llm_vars}
-        vx = self.spec.sim.commands.lin_vel_x
-        values = {
-            "variables": describe_variables(self.llm_vars, T, self.style),
-            "data_format": describe_format(self.llm_vars, T, self.style),
-            "segment_length": str(T),
-            "segment_seconds": f"{T * dt:.3g}",
-            "step_seconds": f"{dt:.3g}",
-            "pairs_per_prompt": str(n_pairs),
-            "reply_example": reply_example(n_pairs),
-            "command_vx_range": f"{vx[0]:g} and {vx[1]:g} m/s",
-            "task_description": self.spec.task.description,
-        }
+        fill = _Fill(self.spec, self.llm_vars, self.style, n_pairs, T, dt)
 
-        def substitute(match: re.Match[str]) -> str:
+        def substitute(match: re.Match[str]) -> str:  # the template passed template_problems in __init__
             key, arg = match.group(1), match.group(2)
-            if key == "var":
-                if arg not in shown:
-                    raise ValueError(f"prompt template refers to {{{{var:{arg}}}}}, but {arg!r} is not in "
-                                     f"[state].llm ({', '.join(shown)})")
-                return shown[arg]
-            if key not in values or arg is not None:
-                raise ValueError(f"unknown placeholder {match.group(0)!r} in the prompt template; "
-                                 f"known: {', '.join(PLACEHOLDERS)}")
-            return values[key]
+            return shown[arg] if key == VAR else FILLERS[key](fill)
 
-        text = PLACEHOLDER.sub(substitute, self.template)
-        if "{{" in text:
-            bad = text[text.index("{{"):].split("}}")[0] + "}}"
-            raise ValueError(f"malformed placeholder {bad!r} in the prompt template")
-        return text
+        return PLACEHOLDER.sub(substitute, self.template)
 
     def user(self, pairs: PairSet, index: Sequence[int]) -> str:
         blocks = []

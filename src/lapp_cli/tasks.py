@@ -32,12 +32,26 @@ def list_tasks() -> list[Path]:
 
 def resolve_task(name_or_path: str) -> Path:
     """A path to an existing file, or a task name such as ``plane`` found in the task folders."""
-    path = Path(name_or_path).expanduser()
-    if path.is_file():
+    from lapp_cli.spec.loader import is_file
+
+    try:
+        path = Path(name_or_path).expanduser()
+    except RuntimeError:  # ~user that does not exist
+        path = Path(name_or_path)
+    if is_file(path):
         return path
+    if _is_dir(path):  # `lapp tasks show tasks/`: say so rather than "no such task"
+        raise SpecError(path, None, "is a folder; expected a task file (.toml) or a task name")
     if path.suffix != ".toml" and os.sep not in name_or_path:
         for d in task_dirs():
-            if (d / f"{name_or_path}.toml").is_file():
+            if is_file(d / f"{name_or_path}.toml"):
                 return d / f"{name_or_path}.toml"
     known = ", ".join(p.stem for p in list_tasks()) or "none found"
     raise SpecError(name_or_path, None, f"no such task file or task name (known tasks: {known})")
+
+
+def _is_dir(path: Path) -> bool:
+    try:
+        return path.is_dir()
+    except (OSError, ValueError):  # a name the OS rejects
+        return False

@@ -1,7 +1,15 @@
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
+
+# Control characters (a key written "a\nb" in TOML, a stray byte) would break the one-line-per-problem rule.
+_CONTROL = re.compile(r"[\x00-\x08\x0a-\x1f\x7f]")
+
+
+def _one_line(text: str) -> str:
+    return _CONTROL.sub(lambda m: ascii(m.group(0))[1:-1], text)
 
 
 class SpecError(Exception):
@@ -17,7 +25,7 @@ class SpecError(Exception):
         self.message = message
         self.problems: list[SpecError] = [self]
         where = ": ".join(part for part in (self.file, key) if part)
-        super().__init__(f"{where}: {message}" if where else message)
+        super().__init__(_one_line(f"{where}: {message}" if where else message))
 
     @classmethod
     def many(cls, errors: Sequence[SpecError]) -> SpecError:

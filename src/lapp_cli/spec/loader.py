@@ -1,4 +1,8 @@
-"""Load a task TOML: parse, follow ``extends``, apply ``--set`` overrides, validate, check names."""
+"""Load a task TOML: parse, follow ``extends``, apply ``--set`` overrides, validate, check names.
+
+Every problem found in one pass is reported (``SpecError.many``), each against the file that holds the key:
+the merged table remembers which layer (grandparent, parent, child, ``--set``) provided each key.
+"""
 
 from __future__ import annotations
 
@@ -6,14 +10,17 @@ import copy
 import importlib.metadata
 import re
 import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote_plus, urlsplit, urlunsplit
 
 from pydantic import BaseModel, ValidationError
 
 from lapp_cli.registry import close_match
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.spec.models import TaskSpec
+from lapp_cli.spec.models import LlmSpec, TaskSpec
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -21,21 +28,145 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 BUILTIN_BACKENDS = ("mujoco", "pybullet")
-# Keys whose values are secrets wherever they appear (e.g. llm.extra.api_key); *_env keys only name a variable.
-SECRET_KEY = re.compile(r"(^|_)(api_?key|key|secret|password|token|authorization|bearer)$", re.IGNORECASE)
+OVERRIDES = "--set"
+REDACTED = "<redacted>"
+# Keys whose values are secrets wherever they appear (llm.extra.api_key, a URL's ?api-key=, ?sig=, ...);
+# *_env keys only name a variable.  Matched on the snake_case form, so apiKey and X-Amz-Signature count too.
+SECRET_KEY = re.compile(r"(^|[_.-])(api[_-]?key|apikey|key|secret|password|passwd|pwd|token|sig|signature|auth|"
+                        r"authorization|bearer|credentials?)$", re.IGNORECASE)
+# Values that look like a credential whatever key they sit under (a key pasted into the wrong field).
+SECRET_VALUE = re.compile(r"^(sk|pk|rk)[-_]|^(xox[abpr]|ghp|gho|github_pat|glpat|hf|AKIA|AIza)[-_A-Z0-9]")
+Loc = tuple[Any, ...]
+
+
+# --- secrets --------------------------------------------------------------------------------------------
+
+def is_secret_key(name: str) -> bool:
+    return bool(SECRET_KEY.search(re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "_", str(name))))
+
+
+def looks_secret(value: str) -> bool:
+    """A string that may be a credential: a known key prefix, or a long run of letters and digits."""
+    long_token = len(value) >= 32 and re.fullmatch(r"[A-Za-z0-9_\-+/=]+", value) is not None \
+        and re.search(r"\d", value) is not None and re.search(r"[A-Za-z]", value) is not None
+    return bool(SECRET_VALUE.search(value)) or long_token
+
+
+def redact_url(text: str) -> str:
+    """``text`` with a URL's user:password and the values of secret-looking query (and fragment) parameters
+    replaced by ``<redacted>``; scheme, host, port and path are kept.  Not a URL: unchanged."""
+    try:
+        parts = urlsplit(text)
+    except ValueError:  # e.g. an unbalanced '[' in the host
+        return REDACTED if "@" in text else text
+    if not parts.scheme or not parts.netloc:
+        return text
+    netloc = parts.netloc
+    if "@" in netloc:  # a user name alone is often a token (https://TOKEN@host): both go
+        netloc = f"{REDACTED}@{netloc.rsplit('@', 1)[1]}"
+
+    def params(query: str) -> str:
+        out = []
+        for pair in re.split(r"([&;])", query):
+            name, eq, value = pair.partition("=")
+            out.append(f"{name}={REDACTED}" if eq and value and is_secret_key(unquote_plus(name)) else pair)
+        return "".join(out)
+
+    return urlunsplit((parts.scheme, netloc, parts.path, params(parts.query), params(parts.fragment)))
+
+
+def redact(value: Any) -> Any:
+    """A copy with any value under a secret-looking key replaced, and credentials cut out of every URL
+    (run directories store this; ``tasks show --resolved`` prints it)."""
+    if isinstance(value, dict):
+        return {k: (REDACTED if is_secret_key(k) else redact(v)) for k, v in value.items()}
+    if isinstance(value, list):
+        return [redact(v) for v in value]
+    if isinstance(value, str) and "://" in value:
+        return redact_url(value)
+    return value
+
+
+def _never_shown(loc: Loc) -> bool:
+    """Keys whose rejected value an error must not echo: anything secret-like, the URL, the extra parameters."""
+    names = [str(p) for p in loc if isinstance(p, str)]
+    return any(is_secret_key(n) for n in names) or names[:2] in (["llm", "api_base"], ["llm", "api_key_env"],
+                                                                  ["llm", "extra"])
+
+
+def shown_value(loc: Loc, value: Any) -> str:
+    """`` (got X)`` for an error message, or '' where X may be a secret (or is a whole table)."""
+    if isinstance(value, dict) or _never_shown(loc):
+        return ""
+    value = redact(value)
+    if isinstance(value, str) and looks_secret(value):
+        return ""
+    if isinstance(value, list) and any(isinstance(v, str) and looks_secret(v) for v in value):
+        return ""
+    return f" (got {value!r})"
+
+
+def redacted_keys(spec: TaskSpec) -> list[str]:
+    """Dotted keys under ``[llm]`` whose value holds ``<redacted>``: a resolved spec (a run's spec.toml)
+    reloaded, its credentials cut out.  Sending them would send the marker to the server."""
+    found: list[str] = []
+
+    def walk(value: Any, key: str) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{key}.{k}")
+        elif isinstance(value, list):
+            for i, v in enumerate(value):
+                walk(v, f"{key}[{i}]")
+        elif isinstance(value, str) and REDACTED in value:
+            found.append(key)
+
+    walk(spec.llm.model_dump(mode="json"), "llm")
+    return found
+
+
+def check_sendable(spec: TaskSpec) -> None:
+    """Raise one line per ``[llm]`` value that lost its credential to redaction.  Call before an LLM request
+    (loading such a spec is fine: eval, play and export never talk to the LLM)."""
+    keys = redacted_keys(spec)
+    if keys:
+        file = getattr(spec, "_source", None)
+        raise SpecError.many([SpecError(file, key, "holds a credential that was redacted when the spec was "
+                                        f"saved; give it again (--set {key}=...) or keep credentials in the "
+                                        "environment (llm.api_key_env names the variable)") for key in keys])
+
+
+# --- reading and merging --------------------------------------------------------------------------------
+
+def read_text(path: Path, what: str = "file") -> str:
+    """UTF-8 text of ``path``; a missing, unreadable, non-UTF-8 file or a folder is a SpecError."""
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise SpecError(path, None, "file not found") from None
+    except IsADirectoryError:
+        raise SpecError(path, None, f"is a folder; expected a {what}") from None
+    except PermissionError:
+        raise SpecError(path, None, "cannot read: permission denied") from None
+    except OSError as exc:
+        raise SpecError(path, None, f"cannot read: {exc.strerror or type(exc).__name__}") from None
+    except ValueError:  # a NUL in the name
+        raise SpecError(path, None, "not a valid file name") from None
+    try:
+        return raw.decode("utf-8").removeprefix("\ufeff")
+    except UnicodeDecodeError as exc:
+        raise SpecError(path, None, f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
+                        "save it as UTF-8") from None
 
 
 def read_toml(path: Path) -> dict[str, Any]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SpecError(path, None, "file not found") from None
-    except OSError as exc:
-        raise SpecError(path, None, f"cannot read: {exc.strerror}") from None
+    text = read_text(path, "task file (TOML)")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(path, None, f"TOML syntax error: {exc}") from None
+    except RecursionError:
+        raise SpecError(path, None, "TOML nested too deeply") from None
 
 
 def deep_merge(base: dict[str, Any], child: dict[str, Any]) -> dict[str, Any]:
@@ -49,25 +180,75 @@ def deep_merge(base: dict[str, Any], child: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_raw(path: Path, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """The merged table of ``path`` and everything it extends (child wins)."""
-    path = path.resolve()
-    if path in _chain:
-        cycle = " -> ".join(p.name for p in (*_chain, path))
-        raise SpecError(_chain[-1], "task.extends", f"cycle in extends: {cycle}")
+@dataclass
+class Layers:
+    """The tables of a task and everything it extends, base first, and ``--set`` last: what each file says,
+    so an error names the file that holds the key."""
+
+    files: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+
+    def merged(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for i, (name, data) in enumerate(self.files):
+            task = data.get("task")
+            if i and name != OVERRIDES and isinstance(task, dict):  # replace acts on what a file extends
+                for dotted in task.get("replace", []):  # a list of strings: checked by load_layers
+                    _drop_key(out, dotted.split("."))
+            out = deep_merge(out, data)
+        return out
+
+    def origin(self, loc: Loc, merged: dict[str, Any]) -> str:
+        """The most derived layer that holds the longest prefix of ``loc`` present in ``merged`` (list items
+        belong to the file holding the list; a missing key to the file holding its table)."""
+        path: list[str] = []
+        node: Any = merged
+        for part in loc:
+            if not isinstance(part, str) or not isinstance(node, dict) or part not in node:
+                break
+            path.append(part)
+            node = node[part]
+        for name, data in reversed(self.files):
+            if (path or name != OVERRIDES) and _has(data, path):
+                return name
+        return self.files[-1][0]
+
+
+def _has(table: Any, path: Sequence[str]) -> bool:
+    for part in path:
+        if not isinstance(table, dict) or part not in table:
+            return False
+        table = table[part]
+    return True
+
+
+def load_layers(path: Path, _chain: tuple[Path, ...] = ()) -> Layers:
+    """``path`` and the files it extends, base first.  Files are named as the user gave them."""
     data = read_toml(path)
-    parent_name = data.get("task", {}).get("extends") if isinstance(data.get("task"), dict) else None
+    chain = (*_chain, path.resolve())
+    task = data.get("task")
+    parent_name = task.get("extends") if isinstance(task, dict) else None
     if parent_name is None:
-        return data
-    if not isinstance(parent_name, str):
+        return Layers([(str(path), data)])
+    if not isinstance(parent_name, str) or not parent_name:
         raise SpecError(path, "task.extends", "expected a file name (string)")
-    parent = (path.parent / parent_name)
-    if not parent.is_file():
-        raise SpecError(path, "task.extends", f"extended file {parent_name!r} not found next to it")
-    base = load_raw(parent, (*_chain, path))
-    for dotted in data["task"].get("replace", []):
-        _drop_key(base, str(dotted).split("."))
-    return deep_merge(base, data)
+    replace = task.get("replace", [])  # type: ignore[union-attr]
+    if not isinstance(replace, list) or not all(isinstance(r, str) for r in replace):
+        raise SpecError(path, "task.replace", "expected a list of dotted keys, e.g. [\"reward\"]")
+    parent = path.parent / parent_name
+    if not is_file(parent):
+        shown = parent_name if len(parent_name) <= 80 else parent_name[:80] + "..."
+        raise SpecError(path, "task.extends", f"extended file {shown!r} not found next to it")
+    if parent.resolve() in chain:  # blamed on the file whose extends closes the loop
+        cycle = " -> ".join(p.name for p in (*chain, parent.resolve()))
+        raise SpecError(path, "task.extends", f"cycle in extends: {cycle}")
+    base = load_layers(parent, chain)
+    base.files.append((str(path), data))
+    return base
+
+
+def load_raw(path: Path) -> dict[str, Any]:
+    """The merged table of ``path`` and everything it extends (child wins)."""
+    return load_layers(path).merged()
 
 
 def _drop_key(table: dict[str, Any], parts: list[str]) -> None:
@@ -78,52 +259,86 @@ def _drop_key(table: dict[str, Any], parts: list[str]) -> None:
     table.pop(parts[-1], None)
 
 
+_DOTTED_KEY = re.compile(r"[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*")
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
-    """``a.b.c=value`` with the value in TOML syntax; a bare word is taken as a string."""
+    """``a.b.c=value`` with the value in TOML syntax; a bare word is taken as a string.  Errors name the key
+    only: the value may be a URL with a credential in it."""
     if "=" not in text:
-        raise SpecError("--set", text, "expected KEY=VALUE, e.g. preference.beta=2.0")
+        shown = text if _DOTTED_KEY.fullmatch(text) and not looks_secret(text) else None
+        raise SpecError(OVERRIDES, shown, "expected KEY=VALUE, e.g. preference.beta=2.0")
     key, raw = text.split("=", 1)
     key, raw = key.strip(), raw.strip()
     if not key or any(not part for part in key.split(".")):
-        raise SpecError("--set", text, "expected a dotted key such as sim.num_envs")
+        shown = key if key and not looks_secret(key) else None
+        raise SpecError(OVERRIDES, shown, "expected a dotted key such as sim.num_envs before '='")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError):
         value = raw
     return key.split("."), value
 
 
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    data = copy.deepcopy(data)
+def apply_overrides(data: dict[str, Any], overrides: list[str], problems: list[SpecError] | None = None
+                    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``data`` with every ``--set`` applied, and the table of the overrides alone (their layer).  A bad
+    override is appended to ``problems`` (and skipped) when given, else raised with the others."""
+    data, layer = copy.deepcopy(data), {}
+    collect = problems is not None
+    problems = problems if problems is not None else []
     for text in overrides:
-        parts, value = parse_override(text)
-        node = data
-        for part in parts[:-1]:
-            nxt = node.setdefault(part, {})
-            if not isinstance(nxt, dict):
-                raise SpecError("--set", ".".join(parts), f"{part!r} is not a table")
-            node = nxt
-        node[parts[-1]] = value
-    return data
+        try:
+            parts, value = parse_override(text)
+        except SpecError as exc:
+            problems.append(exc)
+            continue
+        for target in (data, layer):
+            node = target
+            for part in parts[:-1]:
+                nxt = node.setdefault(part, {})
+                if not isinstance(nxt, dict):
+                    if target is data:
+                        problems.append(SpecError(OVERRIDES, ".".join(parts), f"{part!r} is not a table"))
+                    break
+                node = nxt
+            else:
+                node[parts[-1]] = copy.deepcopy(value)
+    if problems and not collect:
+        raise SpecError.many(problems)
+    return data, layer
 
 
-def _dotted(loc: tuple[Any, ...]) -> str:
+# --- error messages -------------------------------------------------------------------------------------
+
+def _dotted(loc: Loc) -> str:
     out = ""
     for part in loc:
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
     return out
 
 
-def _model_at(loc: tuple[Any, ...]) -> type[BaseModel] | None:
+def _loc(dotted: str) -> Loc:
+    """``a.b[2].c`` -> ('a', 'b', 2, 'c'), the inverse of ``_dotted``."""
+    out: list[Any] = []
+    for part in dotted.split("."):
+        name, *indices = part.split("[")
+        if name:
+            out.append(name)
+        out += [int(i.rstrip("]")) for i in indices if i.rstrip("]").isdigit()]
+    return tuple(out)
+
+
+def _model_at(loc: Loc) -> type[BaseModel] | None:
     """The pydantic model that owns the key at ``loc`` (to suggest a close field name)."""
     model: Any = TaskSpec
     for part in loc[:-1]:
         if isinstance(part, int) or model is None:
             continue
-        field = model.model_fields.get(part)
-        if field is None:
+        field_info = model.model_fields.get(part)
+        if field_info is None:
             return None
-        ann = field.annotation
+        ann = field_info.annotation
         args = getattr(ann, "__args__", ()) or ()
         candidates = [ann, *args]
         nested = [c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)]
@@ -133,33 +348,56 @@ def _model_at(loc: tuple[Any, ...]) -> type[BaseModel] | None:
     return model
 
 
-def _format_validation(file: Path | str, exc: ValidationError) -> SpecError:
-    err = exc.errors()[0]
-    loc = tuple(err["loc"])
-    key = _dotted(loc)
-    if err["type"] == "extra_forbidden":
-        model = _model_at(loc)
-        hint = close_match(str(loc[-1]), model.model_fields) if model else ""
-        message = f"unknown key{hint}"
-    elif err["type"] == "missing":
-        message = "required key is missing"
-    else:
-        got = err.get("input")
-        shown = "" if isinstance(got, dict) else f" (got {got!r})"
-        message = err["msg"].removeprefix("Value error, ") + shown
-    more = len(exc.errors()) - 1
-    if more:
-        message += f" [and {more} more problem{'s' if more > 1 else ''}]"
-    return SpecError(file, key, message)
+def _format_validation(exc: ValidationError, where: Callable[[Loc], str]) -> SpecError:
+    """Every pydantic error as one problem: file (the layer holding the key), dotted key, message."""
+    problems: list[SpecError] = []
+    seen: set[tuple[str, str]] = set()
+    for err in exc.errors():
+        loc = tuple(err["loc"])
+        key = _dotted(loc)
+        if err["type"] == "extra_forbidden":
+            model = _model_at(loc)
+            hint = close_match(str(loc[-1]), model.model_fields) if model else ""
+            if is_secret_key(str(loc[-1])):
+                hint += "; never put a key in a task file: name its environment variable in llm.api_key_env"
+            message = f"unknown key{hint}"
+        elif err["type"] == "missing":
+            message = "required key is missing"
+        else:
+            message = err["msg"].removeprefix("Value error, ") + shown_value(loc, err.get("input"))
+        if (key, message) not in seen:  # a union reports one bad value once per member
+            seen.add((key, message))
+            problems.append(SpecError(where(loc), key, message))
+    return SpecError.many(problems)
+
+
+# --- names pydantic cannot check ------------------------------------------------------------------------
+
+def is_file(path: Path) -> bool:
+    """``path.is_file()``, False for a name the OS rejects (too long, a NUL) instead of raising."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def _exists(path: Path) -> bool:
+    try:
+        return path.exists()
+    except (OSError, ValueError):
+        return False
 
 
 def find_file(name: str, spec_file: Path) -> Path | None:
     """Resolve a path named in a task file: next to it, one folder up (the project root), or the cwd."""
-    candidate = Path(name).expanduser()
+    try:
+        candidate = Path(name).expanduser()
+    except RuntimeError:  # ~user that does not exist
+        return None
     if candidate.is_absolute():
-        return candidate if candidate.exists() else None
+        return candidate if _exists(candidate) else None
     for base in (spec_file.parent, spec_file.parent.parent, Path.cwd()):
-        if (base / candidate).exists():
+        if _exists(base / candidate):
             return (base / candidate).resolve()
     return None
 
@@ -171,83 +409,139 @@ def known_backends() -> list[str]:
     return sorted(names)
 
 
-def check_names(spec: TaskSpec, file: Path | str) -> None:
-    """Names that pydantic cannot check: backends, reward terms, state variables, metrics, files."""
+def labeller_problem(llm: LlmSpec) -> str | None:
+    """Why litellm could not route ``llm.labeller`` (resolved offline, exactly as a request would), or None.
+    litellm is imported only for an LLM labeller, so validating a scripted task stays fast."""
+    from lapp_cli.labels import is_llm
+
+    name = llm.labeller
+    if not is_llm(name):
+        return None
+    from lapp_cli.prompts import import_litellm
+
+    litellm = import_litellm()
+    provider = llm.extra.get("custom_llm_provider")
+    try:
+        litellm.get_llm_provider(name, custom_llm_provider=provider if isinstance(provider, str) else None,
+                                 api_base=llm.api_base)
+    except Exception:  # litellm raises BadRequestError("LLM Provider NOT provided"); any failure here is fatal later
+        prefix = name.split("/", 1)[0] if "/" in name else ""
+        known = [getattr(p, "value", str(p)) for p in litellm.provider_list]
+        hint = close_match(prefix, known) if prefix else ""
+        shown = "" if looks_secret(name) else f" {name!r}"
+        return (f"litellm cannot tell which provider serves{shown}{hint}; write PROVIDER/MODEL (e.g. "
+                "openai/gpt-4o-mini, anthropic/claude-3-5-haiku-latest, ollama/llama3.1; an OpenAI-compatible "
+                "server at llm.api_base: openai/MODEL), 'scripted' or 'replay:FILE'")
+    return None
+
+
+def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | None = None) -> None:
+    """Names that pydantic cannot check: backends, reward terms, state variables, metrics, files, the prompt
+    template's placeholders, the LLM provider.  Every problem is collected; raises ``SpecError.many``."""
     from lapp_cli.metrics import METRICS
     from lapp_cli.rewards import REWARD_TERMS
     from lapp_cli.state import STATE_VARIABLES
 
+    problems: list[tuple[Loc, str]] = []
+    extra: list[SpecError] = []  # problems of other files (the template), already complete
     backends = known_backends()
     if spec.sim.backend not in backends:
-        raise SpecError(file, "sim.backend", f"unknown backend {spec.sim.backend!r}"
-                        f"{close_match(spec.sim.backend, backends)}; installed: {', '.join(backends)}")
-    if spec.sim.backend == "pybullet":  # what PyBullet cannot build is a spec error, not a crash at run time
+        problems.append((("sim", "backend"), f"unknown backend {spec.sim.backend!r}"
+                         f"{close_match(spec.sim.backend, backends)}; installed: {', '.join(backends)}"))
+    elif spec.sim.backend == "pybullet":  # what PyBullet cannot build is a spec error, not a crash at run time
         from backends.pybullet.support import check_supported
 
-        check_supported(spec.sim, file)
+        try:
+            check_supported(spec.sim, file)
+        except SpecError as exc:
+            problems += [(_loc(p.key or "sim"), p.message) for p in exc.problems]
     for name, term in spec.reward.items():
         if name not in REWARD_TERMS:
-            raise SpecError(file, f"reward.{name}", f"unknown reward term{close_match(name, REWARD_TERMS)}")
+            problems.append((("reward", name), f"unknown reward term{close_match(name, REWARD_TERMS)}"))
+            continue
         try:
             REWARD_TERMS.get(name).resolve_params(term.params)
         except ValueError as exc:
-            raise SpecError(file, f"reward.{name}", str(exc)) from None
-    state_lists = [(f"observation.policy[{i}].name", t.name) for i, t in enumerate(spec.observation.policy)]
-    state_lists += [(f"observation.critic[{i}].name", t.name)
-                    for i, t in enumerate(spec.observation.critic or [])]
-    state_lists += [(f"state.llm[{i}].name", v.name) for i, v in enumerate(spec.state.llm)]
-    state_lists += [(f"state.predictor[{i}]", n) for i, n in enumerate(spec.state.predictor)]
-    state_lists += [(f"state.predictor_components.{n}", n) for n in spec.state.predictor_components]
-    for key, name in state_lists:
+            problems.append((("reward", name), str(exc)))
+    state_lists: list[tuple[Loc, str]] = [(("observation", "policy", i, "name"), t.name)
+                                          for i, t in enumerate(spec.observation.policy)]
+    state_lists += [(("observation", "critic", i, "name"), t.name) for i, t in enumerate(spec.observation.critic or [])]
+    state_lists += [(("state", "llm", i, "name"), v.name) for i, v in enumerate(spec.state.llm)]
+    state_lists += [(("state", "predictor", i), n) for i, n in enumerate(spec.state.predictor)]
+    state_lists += [(("state", "predictor_components", n), n) for n in spec.state.predictor_components]
+    for loc, name in state_lists:
         if name not in STATE_VARIABLES:
-            raise SpecError(file, key, f"unknown state variable {name!r}{close_match(name, STATE_VARIABLES)}")
+            problems.append((loc, f"unknown state variable {name!r}{close_match(name, STATE_VARIABLES)}"))
     for name, comps in spec.state.predictor_components.items():
+        if name not in STATE_VARIABLES:
+            continue  # reported above
         size = STATE_VARIABLES[name].size
         bad = [c for c in comps if not 0 <= c < size]
         if bad:
-            raise SpecError(file, f"state.predictor_components.{name}",
-                            f"component {bad[0]} out of range 0..{size - 1}")
+            problems.append((("state", "predictor_components", name), f"component {bad[0]} out of range "
+                             f"0..{size - 1}"))
     for i, crit in enumerate(spec.teacher.criteria):
-        for key, metric, params in ((f"teacher.criteria[{i}].metric", crit.metric, crit.params),
-                                    (f"teacher.criteria[{i}].gate", crit.gate, crit.gate_params)):
+        for key, metric, params in (("metric", crit.metric, crit.params), ("gate", crit.gate, crit.gate_params)):
             if metric is None:
                 continue
+            loc = ("teacher", "criteria", i, key)
             if metric not in METRICS:
-                raise SpecError(file, key, f"unknown metric {metric!r}{close_match(metric, METRICS)}")
+                problems.append((loc, f"unknown metric {metric!r}{close_match(metric, METRICS)}"))
+                continue
             try:
                 METRICS.get(metric).resolve_params(params)
             except ValueError as exc:
-                raise SpecError(file, key, str(exc)) from None
-    if find_file(spec.prompt.template, Path(file)) is None:
-        raise SpecError(file, "prompt.template", f"template file {spec.prompt.template!r} not found")
+                problems.append((loc, str(exc)))
+    template = find_file(spec.prompt.template, Path(file))
+    if template is None:
+        problems.append((("prompt", "template"), f"template file {spec.prompt.template!r} not found"))
+    else:
+        extra += _template_problems(template, spec)
+    reason = labeller_problem(spec.llm)
+    if reason:
+        problems.append((("llm", "labeller"), reason))
+    where = where or (lambda loc: str(file))
+    errors = [SpecError(where(loc), _dotted(loc), message) for loc, message in problems] + extra
+    if errors:
+        raise SpecError.many(errors)
+
+
+def _template_problems(path: Path, spec: TaskSpec) -> list[SpecError]:
+    """The template's placeholder problems, each as ``TEMPLATE:LINE: message``."""
+    from lapp_cli.prompts import template_problems
+
+    try:
+        text = read_text(path, "prompt template (Markdown)")
+    except SpecError as exc:
+        return [exc]
+    return [SpecError(f"{path}:{line}" if line else path, None, message)
+            for line, message in template_problems(text, [v.name for v in spec.state.llm])]
 
 
 def load_task(path: str | Path, overrides: list[str] | None = None) -> TaskSpec:
-    """Parse, merge ``extends``, apply ``--set`` overrides, validate. Raises ``SpecError``."""
+    """Parse, merge ``extends``, apply ``--set`` overrides, validate. Raises ``SpecError`` (all problems)."""
     path = Path(path)
-    data = apply_overrides(load_raw(path), overrides or [])
+    problems: list[SpecError] = []  # bad --set items, reported with whatever else is wrong
     try:
-        spec = TaskSpec.model_validate(data)
-    except ValidationError as exc:
-        where = "--set" if overrides and _touches_overrides(exc, overrides) else path
-        raise _format_validation(where, exc) from None
-    check_names(spec, path)
+        layers = load_layers(path)
+        data, layer = apply_overrides(layers.merged(), overrides or [], problems)
+        if layer:
+            layers.files.append((OVERRIDES, layer))
+        try:
+            spec = TaskSpec.model_validate(data)
+        except ValidationError as exc:
+            raise SpecError.many([*problems, _format_validation(exc, lambda loc: layers.origin(loc, data))]
+                                 ) from None
+    except RecursionError:  # a table nested thousands deep
+        raise SpecError(path, None, "nested too deeply") from None
+    try:
+        check_names(spec, path, lambda loc: layers.origin(loc, data))
+    except SpecError as exc:
+        problems.append(exc)
+    if problems:
+        raise SpecError.many(problems)
     spec._source = path.resolve()  # type: ignore[attr-defined]
     return spec
-
-
-def _touches_overrides(exc: ValidationError, overrides: list[str]) -> bool:
-    key = _dotted(tuple(exc.errors()[0]["loc"]))
-    return any(key.startswith(o.split("=", 1)[0].strip()) for o in overrides)
-
-
-def redact(value: Any) -> Any:
-    """A copy with any value under a secret-looking key replaced (run directories store this)."""
-    if isinstance(value, dict):
-        return {k: ("<redacted>" if SECRET_KEY.search(k) else redact(v)) for k, v in value.items()}
-    if isinstance(value, list):
-        return [redact(v) for v in value]
-    return value
 
 
 def resolved_dict(spec: TaskSpec) -> dict[str, Any]:
