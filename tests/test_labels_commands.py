@@ -67,7 +67,7 @@ def test_run_label_writes_the_labelled_pair_file(tmp_path: Path) -> None:
     assert back.labelled.all() and back.meta["labels"]["labeller"] == "scripted"
     assert back.meta["task"] == "plane"
     text = out.export_text()
-    assert "label 0 (first better)" in text and "wrote 12 pairs (12 labelled)" in text
+    assert "label 0 (first better)" in text and "12 usable labels, 0 dropped" in text
 
 
 def test_dry_run_without_segments_rolls_out_the_backend_with_a_random_policy() -> None:

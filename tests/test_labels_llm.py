@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from lapp_cli.labels import LabellerError, make_labeller
+from lapp_cli.labels.cost import prompt_estimate
 from lapp_cli.labels.llm import BudgetExceeded, LitellmLabeller, retry_after_seconds
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
@@ -153,13 +154,19 @@ def test_a_rerun_is_served_entirely_from_the_cache(spec: TaskSpec, server: Loopb
     assert again.cost_usd == 0.0 and again.cached_cost_usd == pytest.approx(first.cost_usd)
 
 
-def test_the_budget_cap_holds_and_a_resumed_run_pays_only_the_rest(spec: TaskSpec, server: LoopbackServer) -> None:
+def test_the_budget_cap_holds_and_a_resumed_run_pays_only_the_rest(spec: TaskSpec) -> None:
     pairs = random_pairs(25)  # 5 prompts
     probe = make_labeller(spec)
-    estimates = [probe.pricing.estimate(count_tokens(probe.model, p.messages), 15, 64, True)
-                 for p in probe.builder.prompts(pairs)]
-    cap = 2.5 * max(estimates)  # room for two requests, not three
-    spec.llm = spec.llm.model_copy(update={"max_cost_usd": cap, "concurrency": 8})
+    counted = max(count_tokens(probe.model, p.messages) for p in probe.builder.prompts(pairs))
+    worst = probe.pricing.estimate(counted, 15, 64, True)
+    cap = 2.5 * worst  # room for two requests, not three
+    # a server that bills every request at the worst case: spending, not reserving, is what reaches the cap
+    with LoopbackServer(usage_prompt_tokens=prompt_estimate(counted), usage_completion_tokens_per_choice=64) as server:
+        spec.llm = spec.llm.model_copy(update={"max_cost_usd": cap, "concurrency": 8, "api_base": server.url})
+        _budget_cap_holds(spec, server, pairs, cap)
+
+
+def _budget_cap_holds(spec: TaskSpec, server: LoopbackServer, pairs: PairSet, cap: float) -> None:
     labeller = make_labeller(spec)
     batch = labeller.label(pairs)
     # every request the server saw is one of the two the cap allows, or a counted retry of one of them

@@ -158,7 +158,11 @@ def label(
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE (TOML value).")] = None,
     llm: Annotated[str | None, typer.Option(help="Labeller: scripted, replay:FILE or a litellm model.")] = None,
 ) -> None:
-    """Label segment pairs with the task's labeller (or --dry-run to read the prompts before paying)."""
+    """Label segment pairs with the task's labeller (or --dry-run to read the prompts before paying).
+
+    Exit codes: 0 labels written; 1 no pair got a usable label (nothing written, the reason on one line);
+    2 bad input (task, pairs file, --out, cache, API key or model rejected); 3 budget cap hit with
+    llm.on_budget = "stop" (what was labelled is written)."""
     from lapp_cli.spec import load_task
     from lapp_cli.tasks import resolve_task
 
@@ -175,17 +179,28 @@ def label(
     if collect is not None:
         if out is None or collect < 1:
             raise SpecError(None, "--collect", "give a positive number of pairs and --out FILE")
+        from rich.text import Text
+
+        from lapp_cli.io import check_writable
         from lapp_cli.labels.commands import rollout_pairs
 
+        check_writable(out, "--out")  # before the rollout
         pairs = rollout_pairs(spec, collect)
-        pairs.save(out)
-        console.print(f"saved {len(pairs)} unlabelled pairs to {out}", soft_wrap=True)
+        _write_or_fail(lambda: pairs.save(out), out, "the pairs")
+        console.print(Text(f"saved {len(pairs)} unlabelled pairs to {out}"), soft_wrap=True)
         return
     if segments is None or out is None:
         raise SpecError(None, "--segments/--out", "give --segments FILE and --out FILE (or --dry-run, --collect N)")
-    from lapp_cli.labels.commands import run_label
+    from lapp_cli.labels import LabellerError
+    from lapp_cli.labels.commands import LabellingFailed, run_label
 
-    batch = _pairs_file_errors(lambda: run_label(spec, segments, out, console), segments)
+    try:
+        batch = _pairs_file_errors(lambda: run_label(spec, segments, out, console), segments)
+    except LabellerError as exc:  # a missing or rejected key, an unknown model: fix a setting, no retry helps
+        raise SpecError(getattr(spec, "_source", None), exc.key, str(exc)) from None
+    except LabellingFailed as exc:
+        _error_line(str(exc))
+        raise typer.Exit(1) from None
     if batch.budget_hit and spec.llm.on_budget == "stop":
         raise typer.Exit(3)
 
@@ -211,11 +226,29 @@ def fit(
 
 
 def _pairs_file_errors(call, path: Path | None):
-    """Unreadable or mismatched pair files are input errors (exit 2), not tracebacks."""
+    """Unreadable or mismatched pair files are input errors (exit 2), not tracebacks.  A SpecError already
+    names its own file (the pairs file, --out, the cache): it passes through unchanged."""
     try:
         return call()
+    except SpecError:
+        raise
     except ValueError as exc:
-        raise SpecError(path, None, str(exc)) from None
+        raise SpecError(path, None, " ".join(str(exc).split())) from None
+
+
+def _write_or_fail(write, path: Path, what: str) -> None:
+    """An output that fails after the early check (disk full, replaced by a file): one line, exit 2."""
+    try:
+        write()
+    except OSError as exc:
+        raise SpecError(path, "--out", f"cannot write {what} ({exc.strerror or type(exc).__name__})") from None
+
+
+def _error_line(message: str) -> None:
+    """One plain-text error line on stderr (never rich markup: messages hold paths)."""
+    from rich.text import Text
+
+    _console(stderr=True).print(Text("error", style="red") + Text(f": {message}"), soft_wrap=True)
 
 
 def _toml_value(value: object) -> str:

@@ -18,6 +18,10 @@ from __future__ import annotations
 
 import io
 import json
+import struct
+import tokenize
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from lapp_cli.io import atomic_write
+from lapp_cli.spec.errors import SpecError
 
 FORMAT = "lapp-pairs"
 VERSION = 1
@@ -97,15 +102,91 @@ class PairSet:
 
     @classmethod
     def load(cls, path: str | Path) -> PairSet:
+        """Read a pairs file.  It is untrusted input: anything but a sound lapp-pairs file (truncated, empty,
+        garbage, other members, wrong dtypes or shapes, pickled objects) is one ``PairsFileError``."""
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
-                meta = json.loads(str(data["meta"]))
-                if meta.get("format") != FORMAT:
-                    raise ValueError(f"{path}: not a {FORMAT} file")
-                if meta.get("version", 0) > VERSION:
-                    raise ValueError(f"{path}: format version {meta['version']} is newer than this lapp")
-                segs = {k[4:]: data[k] for k in data.files if k.startswith("seg.")}
-                return cls(segs, data["pair_id"], data["iteration"], data["label"], data["votes"], meta)
-        except (OSError, KeyError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: cannot read pairs file ({exc})") from None
+            data = np.load(path, allow_pickle=False)  # never unpickle: a pickle can run code
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise PairsFileError(path, None, f"not a {FORMAT} file (a single .npy array, not an .npz)")
+            with data:
+                return cls(*_read_members(path, data))
+        except PairsFileError:
+            raise
+        except FileNotFoundError:
+            raise PairsFileError(path, None, "file not found") from None
+        except _UNREADABLE as exc:
+            if "pickle" in str(exc).lower():  # numpy's own text would suggest loading it unsafely: never
+                what = "it holds an object array" if "object arrays" in str(exc).lower() else \
+                    "it is neither an .npz zip nor an .npy array"
+                raise PairsFileError(path, None, f"not a {FORMAT} file: {what}; refused rather than unpickled "
+                                     "(unpickling can run code)") from None
+            raise PairsFileError(path, None, f"cannot read pairs file: truncated, damaged or not a {FORMAT} file "
+                                 f"({type(exc).__name__}{_short(exc)})") from None
+
+
+class PairsFileError(SpecError, ValueError):
+    """A pairs file that cannot be read: an input error (exit 2) that names the file; a ValueError as before."""
+
+
+# what numpy, zipfile and json raise on damaged input; anything else is a bug worth a traceback
+# (numpy parses each member's header with tokenize and ast: a damaged header raises their errors too)
+_UNREADABLE = (OSError, EOFError, ValueError, TypeError, LookupError, AttributeError, ArithmeticError,
+               SyntaxError, NotImplementedError, tokenize.TokenError, zipfile.BadZipFile, zlib.error,
+               struct.error, MemoryError, RecursionError)
+_REQUIRED = ("meta", "pair_id", "iteration", "label", "votes")
+
+
+def _printable(text: str, limit: int = 120) -> str:
+    """Text from a damaged file, safe to show on one terminal line (no control characters or escapes)."""
+    text = "".join(c if c.isprintable() else "?" for c in " ".join(text.split()))
+    return text[:limit] + ("..." if len(text) > limit else "")
+
+
+def _short(exc: BaseException) -> str:
+    text = _printable(str(exc))
+    return f": {text}" if text else ""
+
+
+def _array(path: Path, data: Any, name: str, kinds: str, ndim: int | None, what: str) -> np.ndarray:
+    arr = data[name]
+    if arr.dtype.kind not in kinds or (ndim is not None and arr.ndim != ndim):
+        raise PairsFileError(path, _printable(name, 40), f"expected {what}; found {arr.dtype} with shape "
+                             f"{arr.shape}")
+    return arr
+
+
+def _read_members(path: Path, data: Any) -> tuple[Any, ...]:
+    """The arrays of a lapp-pairs file, checked for kind and shape (PairSet checks they agree)."""
+    missing = [name for name in _REQUIRED if name not in data.files]
+    if missing:
+        raise PairsFileError(path, None, f"not a {FORMAT} file: no {', '.join(missing)}")
+    meta_arr = _array(path, data, "meta", "U", 0, "a JSON string")
+    meta = json.loads(str(meta_arr))
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise PairsFileError(path, "meta", f"not a {FORMAT} file")
+    version = meta.get("version", 0)
+    if not isinstance(version, int) or version > VERSION:
+        raise PairsFileError(path, "meta.version", f"format version {version!r} is not one this lapp reads "
+                             f"(up to {VERSION})")
+    segs = {}
+    for key in data.files:
+        if key.startswith("seg."):
+            arr = _array(path, data, key, "biuf", None, "a numeric array (P, 2, T, ...)")
+            segs[key[4:]] = arr.astype(np.float32, copy=False)
+    pair_id = _array(path, data, "pair_id", "iu", 1, "integer ids, shape (P,)").astype(np.int64)
+    iteration = _array(path, data, "iteration", "iu", 1, "integers, shape (P,)").astype(np.int64)
+    label = _array(path, data, "label", "f", 1, "floats y in {0, 0.5, 1} or NaN, shape (P,)").astype(np.float32)
+    votes = _array(path, data, "votes", "iu", 2, "integer counts, shape (P, 4)").astype(np.int32)
+    bad = ~np.isnan(label) & ~((label >= 0.0) & (label <= 1.0))
+    if bad.any():
+        raise PairsFileError(path, "label", f"expected y in [0, 1] (0, 0.5, 1) or NaN; found {label[bad][0]:g}")
+    n = len(pair_id)
+    for name, arr in segs.items():
+        if arr.ndim < 3 or arr.shape[0] != n or arr.shape[1] != 2:
+            raise PairsFileError(path, _printable(f"seg.{name}", 40),
+                                 f"has shape {arr.shape}; expected ({n}, 2, T, ...)")
+    if iteration.shape != (n,) or label.shape != (n,) or votes.shape != (n, 4):
+        raise PairsFileError(path, None, f"pair_id, iteration, label and votes must hold one entry per pair "
+                             f"({n}); votes must be (P, 4)")
+    return segs, pair_id, iteration, label, votes, meta

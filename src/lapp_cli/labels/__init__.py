@@ -40,7 +40,9 @@ def make_labeller(spec: TaskSpec, spent_usd: float = 0.0) -> Labeller:
         found = find_file(target, Path(source)) if source else None
         return ReplayLabeller(found or target)
     from lapp_cli.labels.llm import LitellmLabeller
+    from lapp_cli.spec.loader import check_sendable
 
+    check_sendable(spec)  # a resumed run's api_base lost its credentials to redaction: ask, never send it
     return LitellmLabeller(spec, spent_usd=spent_usd)
 
 

@@ -15,7 +15,13 @@ LABEL_NAMES = ("0 (first better)", "1 (second better)", "2 (equal)", "3 (incompa
 
 
 class LabellerError(RuntimeError):
-    """A problem no retry can fix (missing API key, unknown model, rejected credentials)."""
+    """A problem no retry can fix (missing API key, unknown model, rejected credentials).
+
+    ``key`` names the setting to fix (e.g. ``llm.api_key_env``); the message never holds the key itself."""
+
+    def __init__(self, message: str, key: str | None = None) -> None:
+        super().__init__(message)
+        self.key = key
 
 
 @dataclass
@@ -64,7 +70,13 @@ class LabelBatch:
     agreement: float | None = None  # share of decided pairs where the scripted teacher agrees
     agreement_pairs: int = 0
     budget_hit: bool = False
+    last_error: str = ""  # type (and HTTP status) of the last failed request: never its message
     notes: list[str] = field(default_factory=list)
+
+    @property
+    def usable(self) -> int:
+        """Pairs with a label a predictor can fit on (0, 1 or 2); the rest are dropped."""
+        return int((~np.isnan(self.label)).sum())
 
     def apply(self, pairs: PairSet) -> PairSet:
         """A copy of ``pairs`` with these labels and votes, and a summary in ``meta['labels']``."""

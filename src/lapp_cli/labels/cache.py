@@ -4,6 +4,10 @@ One SQLite file (``replies.sqlite`` in the cache folder).  Each reply is a row k
 (model, messages, sample index); it is committed as soon as it arrives, and SQLite's journal makes each
 commit atomic, so a crash loses at most the requests still in flight.  Rows hold the reply text, its
 share of the call's tokens and cost, and nothing else: no request headers, no API key.
+
+A cache folder may be shared or damaged: a path that is a file, or a ``replies.sqlite`` that is not a
+sound SQLite database, is one ``SpecError`` naming the path and ``llm.cache`` when the cache is opened,
+before any request is paid for.
 """
 
 from __future__ import annotations
@@ -16,6 +20,9 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+from lapp_cli.io import check_writable
+from lapp_cli.spec.errors import SpecError
 
 FILE_NAME = "replies.sqlite"
 
@@ -37,15 +44,40 @@ class CachedReply:
 class ReplyCache:
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder).expanduser()
-        self.folder.mkdir(parents=True, exist_ok=True)
         self.path = self.folder / FILE_NAME
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False, isolation_level=None)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across a process crash
-        self._db.execute("CREATE TABLE IF NOT EXISTS replies (key TEXT PRIMARY KEY, model TEXT, sample INTEGER, "
-                         "content TEXT, prompt_tokens INTEGER, completion_tokens INTEGER, cost_usd REAL, "
-                         "created REAL)")
+        check_writable(self.folder, "llm.cache", directory=True)  # a file in the way is one clear line
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise SpecError(self.folder, "llm.cache", f"cannot create the cache folder ({exc.strerror})") from None
+        if self.path.exists() and not self.path.is_file():
+            raise SpecError(self.path, "llm.cache", "is not a file; expected the SQLite reply cache")
+        self._db = self._open()
+
+    def _open(self) -> sqlite3.Connection:
+        db = None
+        try:
+            db = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False, isolation_level=None)
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across a process crash
+            db.execute("CREATE TABLE IF NOT EXISTS replies (key TEXT PRIMARY KEY, model TEXT, sample INTEGER, "
+                       "content TEXT, prompt_tokens INTEGER, completion_tokens INTEGER, cost_usd REAL, "
+                       "created REAL)")
+            # a truncated file can open and still fail on the first read: check every page now
+            verdict = db.execute("PRAGMA quick_check").fetchone()
+            columns = [row[1] for row in db.execute("PRAGMA table_info(replies)")]
+        except (sqlite3.Error, OSError) as exc:
+            if db is not None:
+                db.close()
+            raise SpecError(self.path, "llm.cache", f"cannot open the reply cache: damaged or not SQLite "
+                            f"({type(exc).__name__}: {exc}); move it away or point llm.cache at another "
+                            "folder") from None
+        if verdict is None or verdict[0] != "ok" or columns[:4] != ["key", "model", "sample", "content"]:
+            db.close()
+            raise SpecError(self.path, "llm.cache", "the reply cache is damaged (SQLite quick_check failed or "
+                            "another table layout); move it away or point llm.cache at another folder")
+        return db
 
     def get(self, model: str, messages: Sequence[Mapping[str, str]], samples: Sequence[int]
             ) -> dict[int, CachedReply]:

@@ -1,4 +1,14 @@
-"""What ``lapp label`` does: a no-network dry run of the first prompt, and labelling a saved pair file."""
+"""What ``lapp label`` does: a no-network dry run of the first prompt, and labelling a saved pair file.
+
+Everything printed here that holds a path, a model name or a message is plain text (``Text`` or escaped),
+never rich markup: a path such as ``runs/x[/y]`` would otherwise break or vanish from the output.
+
+Failure behaviour of ``run_label``: the output path is checked before any pair is labelled (nothing is paid
+for a file that cannot be written); when no pair gets a usable label (every request failed, every reply
+was unreadable, the budget sent nothing...) nothing is written -- an existing file at ``--out`` is left as
+it was -- and ``LabellingFailed`` says why in one line (``lapp label`` exits 1).  Replies that did arrive
+are in the reply cache either way, so a rerun pays only for what is missing.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lapp_cli.io import check_writable
 from lapp_cli.labels import LabelBatch, LabelContext, is_llm, make_labeller
 from lapp_cli.labels.base import LABEL_NAMES
 from lapp_cli.pairs import PairSet
@@ -18,6 +29,10 @@ if TYPE_CHECKING:
     from rich.console import Console
 
     from lapp_cli.spec.models import TaskSpec
+
+
+class LabellingFailed(RuntimeError):
+    """No pair got a usable label; the message says why in one line (counts, last error type, never details)."""
 
 
 def rollout_pairs(spec: TaskSpec, num_pairs: int, seed: int | None = None) -> PairSet:
@@ -63,6 +78,7 @@ def labelling_schedule(spec: TaskSpec) -> int:
 def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console: Console) -> dict[str, Any]:
     """Render the first prompt, show it, and print its token counts and the cost of one prompt and of a
     whole run. No network. Returns the numbers shown."""
+    from rich.markup import escape
     from rich.panel import Panel
     from rich.table import Table
     from rich.text import Text
@@ -96,18 +112,15 @@ def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console:
     run_pairs = labelling_schedule(spec)
     run_prompts = math.ceil(run_pairs / k)
 
-    def usd(x: float | None) -> str:
-        return "unknown" if x is None else f"${x:.4f}"
-
-    table = Table(title=f"dry run: {spec.task.name}", show_header=False)
+    table = Table(title=escape(f"dry run: {spec.task.name}"), show_header=False)
     note = "" if llm else f" (labeller is {spec.llm.labeller!r}; counted as {REFERENCE_MODEL}, the paper's model)"
-    table.add_row("model", model + note)
+    table.add_row("model", Text(model + note))
     table.add_row("serialization", spec.prompt.serialization)
     table.add_row("tokens per prompt", f"{tokens} (system {system_tokens})")
     table.add_row("tokens per pair", f"{per_pair:.0f} (user message / pairs)")
     table.add_row(f"tokens per prompt if {other_style}", str(other_tokens))
     table.add_row("samples per prompt", f"{samples} ({'one call with n' if use_n else 'one call each'})")
-    table.add_row("prices", pricing.source)
+    table.add_row("prices", Text(pricing.source))
     table.add_row("cost of one prompt", f"{usd(expected)} expected, {usd(worst)} at most (max_tokens {max_tokens})")
     table.add_row("run schedule", f"{run_pairs} pairs = {spec.preference.initial_pairs} initial + "
                   f"{spec.train.iterations // spec.preference.relabel_interval} rounds x "
@@ -124,16 +137,19 @@ def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console:
 
 
 def print_summary(batch: LabelBatch, console: Console) -> None:
+    from rich.markup import escape
     from rich.table import Table
+    from rich.text import Text
 
     c = batch.counts
-    table = Table(title=f"labels from {batch.labeller}", show_header=False)
+    table = Table(title=escape(f"labels from {batch.labeller}"), show_header=False)
     for name, count in zip(LABEL_NAMES, c.final, strict=True):
-        table.add_row(f"label {name}", str(count))
-    table.add_row("pairs labelled / dropped", f"{c.pairs - c.dropped} / {c.dropped}")
+        table.add_row(f"label {name}" + (", dropped" if name.startswith("3") else ""), str(count))
+    # a label is what a predictor can fit on: incomparable pairs and pairs without a reply are dropped
+    table.add_row("usable labels / dropped pairs", f"{batch.usable} / {c.pairs - batch.usable}")
     table.add_row("ties broken at random", str(c.ties))
     if is_llm(batch.labeller):
-        table.add_row("replies / invalid replies", f"{c.replies} / {c.errors}")
+        table.add_row("replies / unreadable replies", f"{c.replies} / {c.errors}")
         table.add_row("failed prompts / request errors", f"{c.failed_prompts} / {c.request_errors}")
         table.add_row("requests / retries / cache hits", f"{c.requests} / {c.retries} / {c.cache_hits}")
     if c.budget_skipped:
@@ -142,29 +158,60 @@ def print_summary(batch: LabelBatch, console: Console) -> None:
         table.add_row("pairs not in the replay file", str(c.missing))
     if is_llm(batch.labeller):
         table.add_row("tokens (prompt / completion)", f"{batch.prompt_tokens} / {batch.completion_tokens}")
-        table.add_row("cost", "unknown" if batch.cost_usd is None else f"${batch.cost_usd:.4f}")
+        table.add_row("cost", usd(batch.cost_usd))
     if c.cache_hits:
-        saved = "unknown" if batch.cached_cost_usd is None else f"${batch.cached_cost_usd:.4f}"
-        table.add_row("paid earlier (cache hits)", saved)
+        table.add_row("paid earlier (cache hits)", usd(batch.cached_cost_usd))
     if batch.agreement is not None:
         table.add_row("agreement with the scripted teacher", f"{batch.agreement:.1%} of {batch.agreement_pairs} pairs")
     console.print(table)
     for note in batch.notes:
-        console.print(f"[yellow]note[/yellow]: {note}", soft_wrap=True)
+        console.print(Text("note", style="yellow") + Text(f": {note}"), soft_wrap=True)
+
+
+def usd(x: float | None) -> str:
+    """Dollars, or "unknown" when the model has no price: never a made-up $0.0000."""
+    return "unknown" if x is None else f"${x:.4f}"
+
+
+def failure_reason(batch: LabelBatch) -> str:
+    """Why no pair got a usable label, in one line: counts and the last error type, never request details."""
+    c = batch.counts
+    parts = []
+    if c.failed_prompts:
+        parts.append(f"{c.failed_prompts} prompt(s) failed")
+    if c.request_errors:
+        parts.append(f"{c.request_errors} request error(s)" + (f" (last: {batch.last_error})" if batch.last_error
+                                                               else ""))
+    if c.errors:
+        parts.append(f"{c.errors} of {c.replies} replies unreadable")
+    if c.budget_skipped:
+        parts.append(f"{c.budget_skipped} prompt(s) not sent (budget cap max_cost_usd reached)")
+    if c.final[3]:
+        parts.append(f"{c.final[3]} pair(s) judged incomparable (label 3)")
+    if c.missing:
+        parts.append(f"{c.missing} pair(s) not in the replay file")
+    return f"no usable label for any of {c.pairs} pairs: " + ("; ".join(parts) or "no labeller output")
 
 
 def run_label(spec: TaskSpec, segments_path: str | Path, out_path: str | Path, console: Console) -> LabelBatch:
     """Label a saved pair file with the configured labeller and write the labelled file atomically.
 
     With ``on_budget = "stop"`` a run that hits the cap still writes what it has; the returned batch then
-    has ``budget_hit`` set (the caller decides the exit code)."""
+    has ``budget_hit`` set (the caller decides the exit code).  No usable label at all: ``LabellingFailed``
+    and nothing written.  An unwritable ``out_path`` is a ``SpecError`` before any labelling."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.text import Text
 
     from lapp_cli.labels.llm import BudgetExceeded
+    from lapp_cli.spec.errors import SpecError
 
+    out_path = check_writable(out_path, "--out")  # before anything is paid for
     pairs = PairSet.load(segments_path)
+    if len(pairs) == 0:
+        raise SpecError(segments_path, "--segments", "holds no pairs")
     labeller = make_labeller(spec)
-    unit = "prompts" if is_llm(spec.llm.labeller) else "pairs"
+    llm = is_llm(spec.llm.labeller)
+    unit = "prompts" if llm else "pairs"
     with Progress(TextColumn("[bold]labelling[/bold]"), BarColumn(), MofNCompleteColumn(),
                   TextColumn(unit), TimeElapsedColumn(), console=console, transient=False) as progress:
         task = progress.add_task("label", total=None)
@@ -173,8 +220,16 @@ def run_label(spec: TaskSpec, segments_path: str | Path, out_path: str | Path, c
             batch = labeller.label(pairs, context)
         except BudgetExceeded as exc:
             batch = exc.batch
-    labelled = batch.apply(pairs)
-    labelled.save(out_path)
     print_summary(batch, console)
-    console.print(f"wrote {len(labelled)} pairs ({int(labelled.labelled.sum())} labelled) to {out_path}")
+    if batch.usable == 0:
+        raise LabellingFailed(f"{failure_reason(batch)}; nothing written to {out_path}")
+    labelled = batch.apply(pairs)
+    try:
+        labelled.save(out_path)
+    except OSError as exc:
+        cached = "; labels are cached; rerun with a writable --out to get them at no cost" if llm else ""
+        raise SpecError(out_path, "--out", f"cannot write the labels ({exc.strerror or type(exc).__name__})"
+                        + cached) from None
+    console.print(Text(f"wrote {len(labelled)} pairs to {out_path}: {batch.usable} usable labels, "
+                       f"{len(labelled) - batch.usable} dropped"), soft_wrap=True)
     return batch

@@ -8,10 +8,15 @@ cost is unknown (``None``), never silently zero.
 with a margin, plus ``max_tokens`` for every sample) has been reserved below the cap; when it returns,
 the reservation is replaced by the real cost.  A timed-out request may still be billed, so its estimate
 stays charged.  Many requests in flight can therefore never add up past the cap.
+
+The cap is reached only when what was *spent* plus this request's estimate exceeds it.  A request that
+does not fit only because of other requests' reservations waits for them to settle (their real cost is
+usually far below the worst case) instead of ending the labelling.
 """
 
 from __future__ import annotations
 
+import enum
 import threading
 from typing import TYPE_CHECKING
 
@@ -58,6 +63,12 @@ class Pricing:
         return None if one is None else calls * one
 
 
+class Verdict(enum.Enum):
+    SEND = "send"  # reserved: send the request
+    WAIT = "wait"  # fits once requests in flight settle: ask again after the next settle
+    REFUSED = "refused"  # the cap is reached: send nothing more
+
+
 class Budget:
     """Thread-safe spend tracking against a hard cap (``None`` estimates cannot be checked)."""
 
@@ -65,24 +76,29 @@ class Budget:
         self.cap = cap_usd
         self.spent = spent_usd
         self.reserved = 0.0
+        self.in_flight = 0  # reservations not yet settled
         self.exhausted = False
         self._lock = threading.Lock()
 
-    def reserve(self, estimate: float | None) -> bool:
+    def reserve(self, estimate: float | None) -> Verdict:
         with self._lock:
             if self.exhausted:
-                return False
+                return Verdict.REFUSED
             if estimate is None:
-                return True
-            if self.spent + self.reserved + estimate > self.cap:
+                return Verdict.SEND
+            if self.spent + estimate > self.cap:
                 self.exhausted = True  # from now on no new requests: the run goes on with what it has
-                return False
+                return Verdict.REFUSED
+            if self.spent + self.reserved + estimate > self.cap and self.in_flight:
+                return Verdict.WAIT
             self.reserved += estimate
-            return True
+            self.in_flight += 1
+            return Verdict.SEND
 
     def settle(self, estimate: float | None, actual: float | None) -> None:
         with self._lock:
             if estimate is not None:
-                self.reserved -= estimate
+                self.reserved = max(self.reserved - estimate, 0.0)
+                self.in_flight -= 1
             if actual is not None:
                 self.spent += actual

@@ -8,7 +8,11 @@
   own retries are switched off so that only this policy runs.
 - Every reply goes to the persistent cache (``labels.cache``) the moment it arrives; cached samples are
   never requested again.
-- Cost from the usage of each call (``labels.cost``); ``max_cost_usd`` is checked before each request.
+- Cost from the usage of each call (``labels.cost``); ``max_cost_usd`` is checked before each request
+  (a request that fits only once others in flight settle waits for them; the cap ends labelling only
+  when spent + its estimate exceeds it).
+- A request that fails for good is counted by type and HTTP status, with how many attempts it made;
+  401/402/403/404 raise ``LabellerError`` (naming the setting to fix, never the key).
 - The API key is read from the environment variable ``llm.api_key_env`` (or the provider's default
   variable, read by litellm) and only ever handed to litellm: it is not cached, logged or stored.
 """
@@ -37,7 +41,7 @@ from lapp_cli.labels.base import (
     batch_from_votes,
 )
 from lapp_cli.labels.cache import CachedReply, ReplyCache
-from lapp_cli.labels.cost import Budget, Pricing
+from lapp_cli.labels.cost import Budget, Pricing, Verdict
 from lapp_cli.labels.parse import ReplyError, parse_reply
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import Prompt, PromptBuilder, count_tokens, import_litellm
@@ -57,6 +61,36 @@ class BudgetExceeded(RuntimeError):
 
 class _Refused(Exception):
     """The budget refused a request (never retried)."""
+
+
+class _Failed(Exception):
+    """A request that failed for good: what it was (type and HTTP status, never the message, which may quote
+    request details) and how many attempts were made."""
+
+    def __init__(self, kind: str, attempts: int) -> None:
+        super().__init__(kind)
+        self.kind, self.attempts = kind, attempts
+
+
+def retries_text(attempts: Sequence[int]) -> str:
+    """How often failed requests were retried, as it happened: "without a retry", "after 5 retries"..."""
+    low, high = min(attempts) - 1, max(attempts) - 1
+    if high <= 0:
+        return "without a retry"
+    if low == high:
+        return f"after {high} {'retry' if high == 1 else 'retries'}"
+    return f"after {low} to {high} retries"
+
+
+def error_kind(exc: BaseException) -> str:
+    code = _status(exc)
+    return type(exc).__name__ + (f", HTTP {code}" if code else "")
+
+
+def as_text(content: object) -> str:
+    """Reply content as text the cache can store: lone surrogates (from JSON escapes) become U+FFFD."""
+    text = content if isinstance(content, str) else ("" if content is None else str(content))
+    return text.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
 
 
 def supports_n(model: str) -> bool:
@@ -125,6 +159,7 @@ class _PromptResult:
     replies: dict[int, str] = field(default_factory=dict)
     budget_skipped: bool = False
     request_errors: int = 0
+    failed_attempts: list[int] = field(default_factory=list)  # attempts made by each request that failed
     last_error: str = ""
 
 
@@ -156,14 +191,14 @@ class LitellmLabeller:
             return None  # litellm reads the provider's default variable (e.g. OPENAI_API_KEY)
         key = os.environ.get(name)
         if not key:
-            raise LabellerError(f"environment variable {name} (llm.api_key_env) is not set")
+            raise LabellerError(f"environment variable {name} (llm.api_key_env) is not set", "llm.api_key_env")
         return key
 
     # --- public --------------------------------------------------------------------------------
 
     def label(self, pairs: PairSet, context: LabelContext | None = None) -> LabelBatch:
+        api_key = self._api_key()  # before anything else: a missing key is known without any work
         prompts = self.builder.prompts(pairs)
-        api_key = self._api_key()
         coro = self._run(prompts, api_key, context)
         try:
             asyncio.get_running_loop()
@@ -185,6 +220,7 @@ class LitellmLabeller:
                                  "cached_cost": 0.0, "cached_cost_unknown": 0, "requests": 0, "retries": 0,
                                  "cache_hits": 0}
         sem = asyncio.Semaphore(self.llm.concurrency)
+        self._settled = asyncio.Event()  # set (and replaced) at each settle; per label() call, as is its loop
         done = 0
 
         async def one(p: Prompt) -> _PromptResult:
@@ -232,11 +268,10 @@ class LitellmLabeller:
             except _Refused:
                 result.budget_skipped = True
                 return
-            except LabellerError:
-                raise
-            except Exception as exc:  # counted and reported by type only: messages may quote request details
+            except _Failed as exc:
                 result.request_errors += 1
-                result.last_error = f"{type(exc).__name__}" + (f", HTTP {_status(exc)}" if _status(exc) else "")
+                result.failed_attempts.append(exc.attempts)
+                result.last_error = exc.kind
                 return
             result.replies.update({i: r.content for i, r in replies.items()})
 
@@ -258,21 +293,24 @@ class LitellmLabeller:
         if api_key is not None:
             kwargs["api_key"] = api_key
 
+        attempts = 0
+
         async def attempt() -> Any:
+            nonlocal attempts
             async with sem:
-                if not self.budget.reserve(estimate):
-                    raise _Refused
+                await self._reserve(estimate)
+                attempts += 1
                 try:
                     response = await litellm.acompletion(**kwargs)
                 except BaseException as exc:
                     # a timed-out request may still be billed: keep its estimate charged
-                    self.budget.settle(estimate, estimate if isinstance(exc, litellm.Timeout) else None)
+                    self._settle(estimate, estimate if isinstance(exc, litellm.Timeout) else None)
                     raise
                 usage = getattr(response, "usage", None)
                 p_tok = int(getattr(usage, "prompt_tokens", 0) or 0)
                 c_tok = int(getattr(usage, "completion_tokens", 0) or 0)
                 cost = self.pricing.cost(p_tok, c_tok) if usage is not None else estimate
-                self.budget.settle(estimate, cost)
+                self._settle(estimate, cost)
                 stats["requests"] += 1
                 stats["prompt_tokens"] += p_tok
                 stats["completion_tokens"] += c_tok
@@ -281,9 +319,6 @@ class LitellmLabeller:
                 else:
                     stats["cost"] += cost
                 return response, p_tok, c_tok, cost
-
-        def fatal(exc: BaseException) -> bool:
-            return _status(exc) in FATAL_STATUS
 
         def before_sleep(state: tenacity.RetryCallState) -> None:
             stats["retries"] += 1
@@ -298,16 +333,40 @@ class LitellmLabeller:
         except _Refused:
             raise
         except Exception as exc:
-            if fatal(exc):
-                raise LabellerError(f"{self.model}: {type(exc).__name__} (HTTP {_status(exc)}); "
-                                    "check the model name, llm.api_base and the API key variable") from None
-            raise
-        contents = [getattr(c.message, "content", None) or "" for c in response.choices][:n]
+            if _status(exc) in FATAL_STATUS:
+                raise self._fatal(exc) from None
+            raise _Failed(error_kind(exc), attempts) from None
+        contents = [as_text(getattr(getattr(c, "message", None), "content", None))
+                    for c in (getattr(response, "choices", None) or [])][:n]
         share = len(contents) or 1
         replies = {i: CachedReply(text, p_tok // share, c_tok // share, None if cost is None else cost / share)
                    for i, text in zip(group, contents, strict=False)}
         await asyncio.to_thread(self.cache.put, self.model, messages, replies)
         return replies
+
+    def _fatal(self, exc: BaseException) -> LabellerError:
+        """The one-line error for a status no retry can fix; it names settings, never the key."""
+        code = _status(exc)
+        key_var = self.llm.api_key_env or "the provider's API key variable"
+        if code in (401, 403):
+            why, key = f"the server rejected the API key from {key_var}", "llm.api_key_env"
+        elif code == 402:
+            why, key = "payment required: the account behind the API key has no credit", "llm.api_key_env"
+        else:
+            why, key = "model or endpoint not found: check the model name and llm.api_base", "llm.labeller"
+        return LabellerError(f"{self.model}: {type(exc).__name__} (HTTP {code}): {why}", key)
+
+    async def _reserve(self, estimate: float | None) -> None:
+        """Reserve ``estimate`` under the cap, waiting while only other requests' reservations are in the way."""
+        while (verdict := self.budget.reserve(estimate)) is Verdict.WAIT:
+            await self._settled.wait()  # one loop, no await between the check and here: no settle is missed
+        if verdict is Verdict.REFUSED:
+            raise _Refused
+
+    def _settle(self, estimate: float | None, actual: float | None) -> None:
+        self.budget.settle(estimate, actual)
+        self._settled.set()  # wake every waiter, then arm a fresh event for the next settle
+        self._settled = asyncio.Event()
 
     # --- votes ---------------------------------------------------------------------------------
 
@@ -336,11 +395,15 @@ class LitellmLabeller:
         counts.requests, counts.retries, counts.cache_hits = stats["requests"], stats["retries"], stats["cache_hits"]
         batch, winner = batch_from_votes(pairs, votes, self.rng, self.name, counts)
         batch.prompt_tokens, batch.completion_tokens = stats["prompt_tokens"], stats["completion_tokens"]
-        batch.cost_usd = None if stats["cost_unknown"] else stats["cost"]
-        batch.cached_cost_usd = None if stats["cached_cost_unknown"] else stats["cached_cost"]
+        # without prices nothing is known, not even of a request that failed (it may have been billed)
+        known = self.pricing.known
+        batch.cost_usd = stats["cost"] if known and not stats["cost_unknown"] else None
+        batch.cached_cost_usd = stats["cached_cost"] if known and not stats["cached_cost_unknown"] else None
         errors = [r.last_error for r in results if r.last_error]
         if errors:
-            batch.notes.append(f"{counts.request_errors} request(s) failed after {self.llm.retries} retries "
+            batch.last_error = errors[-1]
+            attempts = [a for r in results for a in r.failed_attempts]
+            batch.notes.append(f"{counts.request_errors} request(s) failed {retries_text(attempts)} "
                                f"(last: {errors[-1]}); their pairs are unlabelled")
         if not self.pricing.known:
             batch.notes.append(f"cost unknown: {self.model} is not in litellm's price map and the task file "

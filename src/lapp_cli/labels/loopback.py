@@ -31,6 +31,15 @@ def default_answer(n_pairs: int, choice: int) -> list[int]:
     return [(i + choice) % 2 if choice % 3 else i % 2 for i in range(n_pairs)]
 
 
+class _QuietServer(ThreadingHTTPServer):
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        # a client that hung up (a cancelled request, a timeout) is normal here: no traceback on stderr
+        import sys
+
+        if not isinstance(sys.exc_info()[1], ConnectionError):
+            super().handle_error(request, client_address)
+
+
 class LoopbackServer:
     def __init__(self, answer: Answer = default_answer, latency: float = 0.0, usage_prompt_tokens: int = 1000,
                  usage_completion_tokens_per_choice: int = 15) -> None:
@@ -41,7 +50,7 @@ class LoopbackServer:
         self.authorization: list[str] = []  # Authorization headers seen (memory only), to check the key was sent
         self._lock = threading.Lock()
         self._closing = threading.Event()
-        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), self._handler())
+        self._httpd = _QuietServer(("127.0.0.1", 0), self._handler())
         self._httpd.daemon_threads = True
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
 

@@ -3,6 +3,10 @@
 Tolerated: surrounding whitespace, a Markdown code fence, a short preamble ("Preferences: [0, 1, ...]")
 and a trailing full stop; the brackets may be missing when the reply is nothing but the values.
 Anything else (several lists, other numbers, the wrong count, long prose) is a ``ReplyError``.
+
+A reply is untrusted text: whatever it holds (thousands of digits, NUL bytes, nested brackets, lone
+surrogates, megabytes), ``parse_reply`` returns labels or raises ``ReplyError`` (counted, never a crash).
+Every pattern below is linear in the text, and the text is capped before any of them runs.
 """
 
 from __future__ import annotations
@@ -11,9 +15,12 @@ import re
 
 VALID = frozenset({0, 1, 2, 3})
 MAX_PREAMBLE = 200  # characters of text allowed before the list
-_FENCE = re.compile(r"^```[A-Za-z0-9_-]*\s*\n?(.*?)\n?```$", re.DOTALL)
+MAX_REPLY = 4000  # a valid reply of 50 labels with preamble and fence is far shorter
+_FENCE = re.compile(r"^```[A-Za-z0-9_-]*[ \t]*\n?(.*?)\n?```$", re.DOTALL)
 _LIST = re.compile(r"\[([^\[\]]*)\]")
-_BARE = re.compile(r"^\s*\d+(\s*[,\s]\s*\d+)*\s*$")
+_SEPARATOR = re.compile(r"[,\s]+")
+_BARE_CHARS = frozenset("0123456789, \t\r\n")
+_LABEL_TOKENS = {str(v): v for v in VALID}
 
 
 class ReplyError(ValueError):
@@ -21,29 +28,35 @@ class ReplyError(ValueError):
 
 
 def _values(body: str, n: int) -> list[int]:
-    items = [tok for tok in re.split(r"[,\s]+", body.strip()) if tok]
-    if not all(re.fullmatch(r"\d+", tok) for tok in items):
-        raise ReplyError(f"non-integer entries in {body.strip()!r}")
-    values = [int(tok) for tok in items]
-    if len(values) != n:
-        raise ReplyError(f"expected {n} labels, got {len(values)}")
-    bad = [v for v in values if v not in VALID]
+    items = [tok for tok in _SEPARATOR.split(body.strip()) if tok]
+    # ASCII digits only: int() would also read "٣" or fail on 5000 digits (a plain ValueError)
+    if not all(tok.isascii() and tok.isdigit() for tok in items):
+        shown = body.strip()
+        raise ReplyError(f"non-integer entries in {shown[:40]!r}{'...' if len(shown) > 40 else ''}")
+    if len(items) != n:
+        raise ReplyError(f"expected {n} labels, got {len(items)}")
+    bad = [tok for tok in items if tok not in _LABEL_TOKENS]
     if bad:
-        raise ReplyError(f"label {bad[0]} is not one of 0, 1, 2, 3")
-    return values
+        raise ReplyError(f"label {bad[0][:12]}{'...' if len(bad[0]) > 12 else ''} is not one of 0, 1, 2, 3")
+    return [_LABEL_TOKENS[tok] for tok in items]
 
 
-def parse_reply(text: str | None, n: int) -> list[int]:
+def parse_reply(text: object, n: int) -> list[int]:
     """The ``n`` labels of one reply, or ``ReplyError`` saying why not."""
-    if text is None or not text.strip():
+    if text is None or (isinstance(text, str) and not text.strip()):
         raise ReplyError("empty reply")
+    if not isinstance(text, str):
+        raise ReplyError(f"reply is {type(text).__name__}, not text")
     body = text.strip()
+    if len(body) > MAX_REPLY:
+        raise ReplyError(f"reply too long ({len(body)} characters)")
     fence = _FENCE.match(body)
     if fence:
         body = fence.group(1).strip()
     lists = _LIST.findall(body)
     if not lists:
-        if _BARE.match(body):
+        if any(c.isdigit() for c in body) and set(body) <= _BARE_CHARS and body[0].isdigit() \
+                and body[-1].isdigit():
             return _values(body, n)
         raise ReplyError("no list of labels found")
     if len(lists) > 1:

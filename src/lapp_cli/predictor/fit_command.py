@@ -8,9 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from lapp_cli.io import check_writable
 from lapp_cli.pairs import PairSet
 
 if TYPE_CHECKING:
@@ -39,17 +41,21 @@ def member_table(report: FitReport) -> Table:
 def run_fit(task_spec: TaskSpec, labels_path: str | Path, out_dir: str | Path | None, console: Console, *,
             seed: int | None = None, group_size: int | None = None) -> FitReport:
     """Fit the ensemble described by ``task_spec.preference`` on ``labels_path``; save it to ``out_dir``
-    (default: ``<labels>.predictor/`` next to the labels file).  Returns the fit report."""
+    (default: ``<labels>.predictor/`` next to the labels file).  Returns the fit report.
+
+    The output folder is checked before the fit, so minutes of training are never lost to a bad path;
+    paths are printed as plain text (escaped), never as rich markup."""
     from lapp_cli.predictor.fitting import fit_pairs
 
     labels_path = Path(labels_path)
     out = Path(out_dir) if out_dir is not None else default_out_dir(labels_path)
+    check_writable(out, "--out", directory=True)
     pairs = PairSet.load(labels_path)
     usable = int(pairs.labelled.sum())
     pref = task_spec.preference
     console.print(f"[bold]fit[/] {pref.predictor} (seq_len {pref.seq_len}, {pref.layers} layers, "
                   f"{pref.embed_dim} dims, {pref.heads} heads) on {usable} of {len(pairs)} pairs from "
-                  f"{labels_path}; {pref.ensemble_size} members, keep {pref.keep}")
+                  f"{escape(str(labels_path))}; {pref.ensemble_size} members, keep {pref.keep}")
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[losses]}"), TimeElapsedColumn())
     with Progress(*columns, console=console, transient=False) as progress:
@@ -65,8 +71,13 @@ def run_fit(task_spec: TaskSpec, labels_path: str | Path, out_dir: str | Path | 
         reward, report = fit_pairs(pairs, pref, task_spec.state, task_spec.observation,
                                    seed=task_spec.sim.seed if seed is None else seed,
                                    group_size=group_size, on_epoch=on_epoch)
-    reward.save(out)
+    try:
+        reward.save(out)
+    except OSError as exc:  # the folder changed under us (disk full, replaced by a file) after the check
+        from lapp_cli.spec.errors import SpecError
+
+        raise SpecError(out, "--out", f"cannot write the predictor ({exc.strerror or type(exc).__name__})") from None
     console.print(member_table(report))
     console.print(f"validation accuracy of the kept ensemble ({', '.join(map(str, report.kept))}): "
-                  f"[bold]{report.val_accuracy:.3f}[/] on {report.n_val} pairs; saved to {out}")
+                  f"[bold]{report.val_accuracy:.3f}[/] on {report.n_val} pairs; saved to {escape(str(out))}")
     return report
