@@ -1,7 +1,9 @@
 """What ``lapp eval``, ``compare``, ``play``, ``plot`` and ``export`` do, with plain arguments.
 
 Each function checks its input before anything heavy is imported (a bad metric name fails in a moment),
-raises ``SpecError`` for bad input (the CLI exits 2) and returns the exit code otherwise.
+and output paths before any policy is loaded or frame rendered; raises ``SpecError`` for bad input (the
+CLI exits 2) and returns the exit code otherwise.  Paths and messages are printed as plain text, never as
+rich markup (a folder may be called ``r[red]``).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from lapp_cli.evaluation import metrics as eval_metrics
 from lapp_cli.evaluation.policy import default_command, run_spec
+from lapp_cli.io import check_writable
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.training.rundir import RunDir
 
@@ -35,8 +38,9 @@ def _command_used(spec: TaskSpec, command: float | None) -> float | None:
 
 def _error(exc: Exception) -> None:
     from rich.console import Console
+    from rich.text import Text
 
-    Console(stderr=True, highlight=False).print(f"[red]error[/red]: {exc}", soft_wrap=True)
+    Console(stderr=True, highlight=False).print(Text("error", style="red") + Text(f": {exc}"), soft_wrap=True)
 
 
 def _short(run: RunDir) -> str:
@@ -95,8 +99,9 @@ def run_eval(run: str | Path, metric: str | Sequence[str], console: Console, che
     from rich.table import Table
 
     cmd = "none (task has no command)" if result["command"] is None else f"{result['command']:g} m/s"
-    console.print(f"[bold]{result['task']}[/bold]  run {escape(str(rundir.path))}  checkpoint {result['checkpoint']}  "
-                  f"command {cmd}  {episodes} episodes  randomisation {'on' if randomize else 'off'}",
+    console.print(f"[bold]{escape(result['task'])}[/bold]  run {escape(str(rundir.path))}  "
+                  f"checkpoint {result['checkpoint']}  command {cmd}  {episodes} episodes  "
+                  f"randomisation {'on' if randomize else 'off'}",
                   soft_wrap=True)
     table = Table()
     table.add_column("metric", no_wrap=True, min_width=max(len(k) for k in result["metrics"]))
@@ -133,6 +138,7 @@ def run_compare(runs: Sequence[str | Path], metric: str | Sequence[str], console
         console.file.flush()
         return 0
     from rich.table import Table
+    from rich.text import Text
 
     labels: list[str] = []
     for r in results:
@@ -146,7 +152,7 @@ def run_compare(runs: Sequence[str | Path], metric: str | Sequence[str], console
         for label in labels:
             s = r["metrics"].get(label)
             cells.append("-" if s is None else f"{_fmt(s['mean'])} ± {_fmt(s['std'])}")
-        table.add_row(_short(rundir), r["task"], str(r["checkpoint"]),
+        table.add_row(Text(_short(rundir)), Text(r["task"]), str(r["checkpoint"]),
                       "-" if r["command"] is None else f"{r['command']:g}", *cells)
     console.print(table)
     console.print(f"mean ± std over {episodes} episodes per run", style="dim")
@@ -173,6 +179,10 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
     ckpt = rundir.checkpoint(checkpoint)
     if video is None and frames is None:
         video = rundir.path / "videos" / f"{ckpt.name}.mp4"
+    if frames is not None:  # before loading the policy and rendering: not after a minute of frames
+        check_writable(frames, "--frames", directory=True)
+    else:
+        check_writable(video, "--video")  # type: ignore[arg-type]
     try:
         gl = select_gl()  # before MuJoCo is imported
     except RenderError as exc:
@@ -197,7 +207,7 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
         with camera:
             sink, note = open_sink(video, frames, rate)
             if note:
-                console.print(f"[yellow]note[/yellow]: {note}", soft_wrap=True)
+                console.print(f"note: {note}", soft_wrap=True, markup=False)
             try:
                 obs = lp.vecenv.get_observations()
                 sink.add(camera.frame())
@@ -232,10 +242,11 @@ def run_plot(run: str | Path, console: Console, out: Path | None = None, checkpo
     _positive(seconds, "--seconds")
     rundir = RunDir.find(run)
     spec = run_spec(rundir, overrides)
-    has_checkpoint = rundir.latest_checkpoint() is not None
+    has_checkpoint = bool(rundir.checkpoint_folders())
     if has_checkpoint or str(checkpoint) != "latest":
-        rundir.checkpoint(checkpoint)
+        rundir.checkpoint(checkpoint)  # damaged checkpoints are named here, not reported as "none yet"
     out = rundir.path / "plots" if out is None else out
+    check_writable(out, "--out", directory=True)
     out.mkdir(parents=True, exist_ok=True)
 
     from lapp_cli.evaluation import plots
@@ -287,6 +298,7 @@ def run_export(run: str | Path, fmt: str, console: Console, out: Path | None = N
     out = rundir.path / "export" / f"policy_{ckpt.name}{SUFFIX[fmt]}" if out is None else out
     if out.suffix == ".json":
         raise SpecError(None, "--out", "the model file cannot end in .json (the description goes there)")
+    check_writable(out, "--out")
 
     from lapp_cli.evaluation.policy import load_policy
 

@@ -5,11 +5,15 @@ each whole episode, then summarised over the K episodes (mean, std, min, max).  
 that the registry does not define, except the per-episode flags ``fall_rate`` and ``success_rate``.
 
 Success is defined per task, in ``SUCCESS`` below, as conditions on the same registry metrics.
+
+A metric that has nothing to measure (an episode of zero steps, or all-NaN state) is NaN, with an
+``EmptyEpisodeWarning``; the summary is then over the episodes that gave a number (``n`` counts them).
 """
 
 from __future__ import annotations
 
 import difflib
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +28,32 @@ from lapp_cli.state import FEET
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
+
+
+class EmptyEpisodeWarning(RuntimeWarning):
+    """An eval metric had no data in an episode; its value there is NaN."""
+
+
+def metric_value(metric: str, episode: dict[str, np.ndarray], dt: float, params: dict[str, Any] | None = None
+                 ) -> float:
+    """``episode_metric``, but NaN with a warning (never an exception) when the episode gives no number."""
+    steps = min((len(v) for v in episode.values()), default=0)
+    if steps == 0:
+        warnings.warn(f"{metric}: an episode has no steps; its value is NaN", EmptyEpisodeWarning, stacklevel=2)
+        return float("nan")
+    try:
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # numpy's "mean of empty slice" and kin
+            value = episode_metric(metric, episode, dt, params)
+    except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
+        warnings.warn(f"{metric}: cannot compute over an episode ({exc}); its value is NaN", EmptyEpisodeWarning,
+                      stacklevel=2)
+        return float("nan")
+    if not np.isfinite(value):
+        warnings.warn(f"{metric}: no finite value over an episode (NaN state?); its value is NaN",
+                      EmptyEpisodeWarning, stacklevel=2)
+        return float("nan")
+    return value
 
 
 @dataclass(frozen=True)
@@ -63,7 +93,7 @@ class Condition:
         if self.last_s is not None:
             n = max(1, round(self.last_s / dt))
             episode = {k: v[-n:] for k, v in episode.items()}
-        x = episode_metric(self.metric, episode, dt, self.params)
+        x = metric_value(self.metric, episode, dt, self.params)
         return x >= self.value if self.op == ">=" else x <= self.value
 
 
@@ -162,13 +192,20 @@ class Episodes:
 
     @property
     def lengths_s(self) -> np.ndarray:
-        return np.array([len(next(iter(ep.values()))) * self.dt for ep in self.data])
+        return np.array([min((len(v) for v in ep.values()), default=0) * self.dt for ep in self.data])
 
 
 def stats(values: np.ndarray, unit: str, group: str) -> dict[str, Any]:
+    """Mean, std, min, max over the episodes with a number (all NaN when none has one)."""
     v = np.asarray(values, dtype=np.float64)
-    return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
-            "n": len(v), "unit": unit, "group": group, "values": [float(x) for x in v]}
+    finite = v[np.isfinite(v)]
+    if len(finite):
+        summary = [float(finite.mean()), float(finite.std()), float(finite.min()), float(finite.max())]
+    else:
+        summary = [float("nan")] * 4
+    mean, std, low, high = summary
+    return {"mean": mean, "std": std, "min": low, "max": high, "n": len(finite), "unit": unit, "group": group,
+            "values": [float(x) for x in v]}
 
 
 def summarize(names: Sequence[str], episodes: Episodes, spec: TaskSpec) -> dict[str, dict[str, Any]]:
@@ -190,6 +227,6 @@ def summarize(names: Sequence[str], episodes: Episodes, spec: TaskSpec) -> dict[
             out["success_rate"] = stats(np.array(flags, dtype=np.float64), "1", name)
         else:
             for row in GROUPS[name]:
-                values = [episode_metric(row.metric, ep, dt, row.params) for ep in episodes.data]
+                values = [metric_value(row.metric, ep, dt, row.params) for ep in episodes.data]
                 out[row.label] = stats(np.array(values), row.unit, name)
     return out

@@ -1,7 +1,8 @@
 """A trained policy from a run checkpoint, on fresh evaluation envs of the run's own task.
 
 The env and the rsl_rl runner are rebuilt from the run's ``spec.toml`` exactly as the trainer built them
-(same observation, same network config), then ``runner.load`` restores the weights and normalisation.
+(same observation, same network config), then the weights and normalisation are loaded from
+``policy.pt`` as tensors only (``load_runner_state``: never rsl_rl's unpickling ``runner.load``).
 The inference policy outputs the mean action (no sampling).
 """
 
@@ -9,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from lapp_cli.spec import load_task
 from lapp_cli.spec.models import RandomizationSpec, TaskSpec
-from lapp_cli.training.rundir import RunDir
+from lapp_cli.training.rundir import RunDir, load_runner_state, read_meta
 
 if TYPE_CHECKING:
     from lapp_cli.env import TaskEnv
@@ -82,7 +82,7 @@ def load_policy(run: RunDir, checkpoint: str | int = "latest", *, num_envs: int 
     from lapp_cli.training.vecenv import LappVecEnv
 
     path = run.checkpoint(checkpoint)
-    meta = json.loads((path / "meta.json").read_text())
+    meta = read_meta(path)
     base = spec if spec is not None else run_spec(run, overrides)
     espec = eval_spec(base, num_envs, command, randomize)
     torch.set_num_threads(espec.train.torch_threads)
@@ -92,8 +92,8 @@ def load_policy(run: RunDir, checkpoint: str | int = "latest", *, num_envs: int 
         with contextlib.redirect_stdout(io.StringIO()):  # rsl_rl prints the networks; stdout stays ours
             runner = OnPolicyRunner(vecenv, rsl_rl_config(espec.ppo, espec.train.save_interval), log_dir=None,
                                     device="cpu")
-        runner.load(str(path / "policy.pt"), load_cfg={"actor": True, "critic": False, "optimizer": False,
-                                                       "iteration": True, "rnd": False}, map_location="cpu")
+        load_runner_state(runner, path / "policy.pt", {"actor": True, "critic": False, "optimizer": False,
+                                                       "iteration": True, "rnd": False})
         policy = runner.get_inference_policy("cpu")
     except BaseException:
         env.close()

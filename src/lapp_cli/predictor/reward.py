@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import io
 import json
-import pickle
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -27,15 +26,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lapp_cli.io import atomic_write, atomic_write_text
+from lapp_cli.io import atomic_write, atomic_write_text, load_tensors
 from lapp_cli.predictor.features import FeatureLayout
 from lapp_cli.predictor.networks import NetConfig, Params, TokenStream, step_rewards, window_rewards
 from lapp_cli.predictor.report import FitReport
+from lapp_cli.spec.errors import SpecError
 
 WEIGHTS_FILE = "weights.pt"
 CONFIG_FILE = "predictor.json"
 FORMAT = "lapp-predictor"
 VERSION = 1
+
+
+class PredictorFileError(SpecError, ValueError):
+    """A predictor folder that cannot be loaded: one line naming the file (exit 2 in the CLI).  Also a
+    ValueError, which is what callers of ``load`` have always caught."""
 
 
 class PreferenceReward:
@@ -132,20 +137,29 @@ class PreferenceReward:
 
     @classmethod
     def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> PreferenceReward:
-        directory = Path(directory)
+        """Read ``weights.pt`` as tensors and plain data only (nothing in it can run code)."""
+        path = Path(directory) / WEIGHTS_FILE
         try:
-            payload = torch.load(directory / WEIGHTS_FILE, map_location=device, weights_only=True)
+            payload = load_tensors(path, "predictor weights", map_location=str(device))
+        except SpecError as exc:
+            raise PredictorFileError(path, None, f"cannot read predictor: {exc.message}") from None
+        try:
             meta = json.loads(payload["meta"])
-        except (OSError, KeyError, TypeError, json.JSONDecodeError, RuntimeError, pickle.UnpicklingError,
-                EOFError) as exc:
-            raise ValueError(f"{directory}: cannot read predictor ({exc})") from None
-        if meta.get("format") != FORMAT or meta.get("version", 0) > VERSION:
-            raise ValueError(f"{directory}: not a {FORMAT} v{VERSION} directory")
-        params = {k[6:]: v for k, v in payload.items() if k.startswith("param.")}
-        layout = None if meta["layout"] is None else FeatureLayout.from_json(meta["layout"])
-        report = None if meta["report"] is None else FitReport.from_json(meta["report"])
-        return cls(NetConfig.from_json(meta["config"]), params, payload["norm.mean"], payload["norm.std"],
-                   layout, report)
+            if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("version", 0) > VERSION:
+                raise PredictorFileError(path, None, f"cannot read predictor: not a {FORMAT} v{VERSION} file")
+            params = {k[6:]: v for k, v in payload.items() if isinstance(k, str) and k.startswith("param.")}
+            if not params or not all(isinstance(v, Tensor) for v in params.values()):
+                raise ValueError("no network parameters")
+            layout = None if meta["layout"] is None else FeatureLayout.from_json(meta["layout"])
+            report = None if meta["report"] is None else FitReport.from_json(meta["report"])
+            return cls(NetConfig.from_json(meta["config"]), params, payload["norm.mean"], payload["norm.std"],
+                       layout, report)
+        except PredictorFileError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, RecursionError) as exc:
+            detail = str(exc).splitlines()[0][:120] if str(exc) else ""
+            raise PredictorFileError(path, None, f"cannot read predictor: damaged ({type(exc).__name__}"
+                                     + (f": {detail})" if detail else ")")) from None
 
 
 class RewardStream:

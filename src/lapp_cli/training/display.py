@@ -1,4 +1,7 @@
-"""The live training display: a rich panel on a terminal, one plain line per iteration elsewhere."""
+"""The live training display: a rich panel on a terminal, one plain line per iteration elsewhere.
+
+Everything is printed as plain text (``markup=False``, ``Text`` cells): task names, paths and labeller
+messages may hold brackets that rich would otherwise read as markup."""
 
 from __future__ import annotations
 
@@ -8,10 +11,23 @@ from typing import Any
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
+from rich.text import Text
 
 
 def _fmt_cost(info: dict[str, Any]) -> str:
-    return f"${info['cost_usd']:.4f}" + ("" if info["cost_known"] else " + unknown")
+    """Never $0 for a price nobody knows: "unknown", or the known part "+ unknown"."""
+    if info["cost_known"]:
+        return f"${info['cost_usd']:.4f}"
+    return "cost unknown" if info["cost_usd"] == 0 else f"${info['cost_usd']:.4f} + unknown"
+
+
+def _fmt_labels(info: dict[str, Any]) -> str:
+    """Usable labels, then what went wrong (only when something did)."""
+    text = f"labels {info['labels']}"
+    shown = (("dropped", "dropped"), ("request_errors", "failed requests"), ("failed_prompts", "failed prompts"),
+             ("failed_in_a_row", "failed rounds in a row"))
+    problems = [f"{info[key]} {name}" for key, name in shown if info.get(key)]
+    return text + (f" ({', '.join(problems)})" if problems else "")
 
 
 class TrainDisplay:
@@ -32,7 +48,7 @@ class TrainDisplay:
             self.live.__exit__(*exc)
 
     def log(self, message: str) -> None:
-        self.console.print(message, highlight=False, soft_wrap=True)
+        self.console.print(message, markup=False, highlight=False, soft_wrap=True)
 
     def eta(self, info: dict[str, Any]) -> str:
         done = info["iteration"] + 1 - self.start_iteration
@@ -49,15 +65,15 @@ class TrainDisplay:
         if self.live is None:
             self.console.print(
                 f"it {it}/{total}  {info['steps_per_s']:.0f} steps/s  r_E {info['env_reward']:.3f}  "
-                f"r_p {info['pref_reward']:.3f}  labels {info['labels']}  {_fmt_cost(info)}  "
-                f"relabel {relabel}  eta {self.eta(info)}", highlight=False, soft_wrap=True)
+                f"r_p {info['pref_reward']:.3f}  {_fmt_labels(info)}  {_fmt_cost(info)}  "
+                f"relabel {relabel}  eta {self.eta(info)}", markup=False, highlight=False, soft_wrap=True)
             return
-        table = Table(title=f"lapp train — {self.task}", show_header=False, expand=False)
+        table = Table(title=Text(f"lapp train — {self.task}"), show_header=False, expand=False)
         for key, value in (("iteration", f"{it} / {total}"), ("env steps/s", f"{info['steps_per_s']:.0f}"),
                            ("mean env reward / step", f"{info['env_reward']:.4f}"),
                            ("mean pref reward / step", f"{info['pref_reward']:.4f} ± {info['pref_reward_std']:.4f}"),
-                           ("labels so far", str(info["labels"])), ("LLM cost", _fmt_cost(info)),
-                           ("next relabel", relabel), ("predictor refits", str(info["refits"])),
-                           ("ETA", self.eta(info))):
-            table.add_row(key, value)
+                           ("labels so far", _fmt_labels(info).removeprefix("labels ")),
+                           ("LLM cost", _fmt_cost(info)), ("next relabel", relabel),
+                           ("predictor refits", str(info["refits"])), ("ETA", self.eta(info))):
+            table.add_row(key, Text(value))
         self.live.update(table)

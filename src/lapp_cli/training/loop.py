@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import dataclasses
 import io
 import random
 import signal
 import time
-from collections.abc import Callable
+import zipfile
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,12 +32,20 @@ import numpy as np
 import torch
 
 from lapp_cli.pairs import PairSet
+from lapp_cli.spec.errors import SpecError
 from lapp_cli.spec.models import TaskSpec
-from lapp_cli.training.rundir import RunDir
+from lapp_cli.training.rundir import RunDir, load_runner_state, read_meta
 
 
 class TrainingError(RuntimeError):
     """A run cannot go on (e.g. no usable labels); the CLI prints it in one line and exits 1."""
+
+
+class LabellingFailed(TrainingError):
+    """``llm.on_failure = "stop"``: too many relabel rounds in a row without a usable label.  The trainer
+    writes a checkpoint first; ``checkpoint`` is where."""
+
+    checkpoint: Path | None = None
 
 
 @dataclass
@@ -49,22 +59,53 @@ class RelabelResult:
     label_seconds: float
     fit_seconds: float
 
+    @property
+    def usable(self) -> int:
+        """New pairs with a usable label; 0 makes this a failed round (model and report are then None)."""
+        return int(self.labelled.labelled.sum())
+
 
 @dataclass
 class Totals:
     """What the run has spent and gathered so far (kept in checkpoints)."""
 
     labels: list[int] = field(default_factory=lambda: [0, 0, 0, 0])
-    errors: int = 0
+    errors: int = 0  # replies that were not a valid label list
     ties: int = 0
-    dropped: int = 0
-    pairs_labelled: int = 0
+    dropped: int = 0  # pairs sent for labelling that got no usable label
+    pairs_labelled: int = 0  # pairs sent for labelling (usable + dropped)
+    request_errors: int = 0  # requests that failed after all retries (timeouts, rate limits, HTTP errors)
+    failed_prompts: int = 0  # prompts without one valid reply
+    failed_rounds: int = 0  # relabel rounds without one usable new label
+    failed_in_a_row: int = 0  # ... of them since the last round that gave labels
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost_usd: float = 0.0
     cost_known: bool = True
     refits: int = 0
     env_steps: int = 0
+
+    @property
+    def usable(self) -> int:
+        return self.pairs_labelled - self.dropped
+
+    @property
+    def cost(self) -> float | None:
+        """Dollars spent; None when any of it is unknown (never report an unknown price as $0)."""
+        return self.cost_usd if self.cost_known else None
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> Totals:
+        """From a checkpoint's ``totals``; fields it lacks (older checkpoints) start at 0."""
+        values: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in state:
+                continue
+            value = state[f.name]
+            if not _same_kind(value, getattr(cls(), f.name)):
+                raise TypeError(f"totals.{f.name} is {type(value).__name__}")
+            values[f.name] = value
+        return cls(**values)
 
     def add(self, batch: Any) -> None:
         counts = batch.counts
@@ -73,12 +114,23 @@ class Totals:
         self.ties += counts.ties
         self.dropped += counts.dropped
         self.pairs_labelled += counts.pairs
+        self.request_errors += counts.request_errors
+        self.failed_prompts += counts.failed_prompts
         self.prompt_tokens += batch.prompt_tokens
         self.completion_tokens += batch.completion_tokens
         if batch.cost_usd is None:
             self.cost_known = False
         else:
             self.cost_usd += batch.cost_usd
+
+
+def _same_kind(value: Any, default: Any) -> bool:
+    """A checkpoint's value can stand where the default stood (a crafted file cannot smuggle in objects)."""
+    if isinstance(default, list):
+        return isinstance(value, list) and len(value) == len(default) and all(type(v) is int for v in value)
+    if type(default) is float:
+        return type(value) in (int, float)
+    return type(value) is type(default)
 
 
 def fifo(dataset: PairSet | None, new: PairSet, size: int) -> PairSet:
@@ -99,6 +151,9 @@ def relabel_and_fit(labeller: Any, pairs: PairSet, dataset: PairSet | None, spec
     labelled = batch.apply(pairs)
     new_dataset = fifo(dataset, labelled, spec.preference.dataset_size)
     mid = time.perf_counter()
+    if dataset is not None and len(dataset) >= 2 and not labelled.labelled.any():
+        # nothing new to learn from: refitting the same dataset would only reshuffle the predictor
+        return RelabelResult(iteration, labelled, dataset, None, None, batch, mid - start, 0.0)
     if new_dataset.labelled.sum() < 2:
         counts = batch.counts
         raise TrainingError(f"only {int(new_dataset.labelled.sum())} usable labelled pairs, cannot fit the "
@@ -204,36 +259,59 @@ class Trainer:
 
     def _apply(self, result: RelabelResult) -> None:
         assert self.pref_listener is not None
-        self.dataset = result.dataset
-        self.pref_listener.set_model(result.model)
-        self.totals.add(result.batch)
-        self.totals.refits += 1
-        self.last_report, self.last_batch = result.report, result.batch
-        counts = result.batch.counts
-        self.log(f"labels at iteration {result.iteration}: {counts.pairs} pairs, 0/1/2/3 = {counts.final}, "
-                 f"errors {counts.errors}, ties {counts.ties}; dataset {len(result.dataset)}; predictor val acc "
-                 f"{result.report.val_accuracy:.3f} (label {result.label_seconds:.1f} s, "
-                 f"fit {result.fit_seconds:.1f} s)")
-        if result.batch.budget_hit:
-            self.log("LLM budget cap reached: " + "; ".join(result.batch.notes))
-        if self.writer is not None:
-            it = max(0, result.iteration)
-            w = self.writer
+        batch, counts, totals = result.batch, result.batch.counts, self.totals
+        totals.add(batch)
+        failed = result.model is None
+        totals.failed_rounds += int(failed)
+        totals.failed_in_a_row = totals.failed_in_a_row + 1 if failed else 0
+        if not failed:
+            self.dataset = result.dataset
+            self.pref_listener.set_model(result.model)
+            totals.refits += 1
+            self.last_report = result.report
+        self.last_batch = batch
+        outcome = (f"no usable label: the predictor is kept (failed round {totals.failed_in_a_row} in a row)"
+                   if failed else f"predictor val acc {result.report.val_accuracy:.3f}")
+        self.log(f"labels at iteration {result.iteration}: {counts.pairs} pairs, {result.usable} usable, "
+                 f"{counts.dropped} dropped (0/1/2/3 = {counts.final}, ties {counts.ties}); "
+                 f"{counts.request_errors} failed requests, {counts.failed_prompts} failed prompts, "
+                 f"{counts.errors} unreadable replies; dataset {len(self.dataset or [])}; {outcome} "
+                 f"(label {result.label_seconds:.1f} s, fit {result.fit_seconds:.1f} s)")
+        if batch.budget_hit:
+            self.log("LLM budget cap reached: " + "; ".join(batch.notes))
+        elif batch.notes and (failed or counts.request_errors or counts.failed_prompts):
+            self.log("labelling: " + "; ".join(batch.notes))
+        self._write_label_scalars(result)
+        if failed and totals.failed_in_a_row >= self.spec.llm.max_failed_rounds:
+            why = (f"{totals.failed_in_a_row} labelling rounds in a row gave no usable label "
+                   f"({counts.request_errors} failed requests, {counts.failed_prompts} failed prompts in the last)")
+            if self.spec.llm.on_failure == "stop":
+                raise LabellingFailed(f"{why}; stopping (llm.on_failure = 'stop')")
+            self.log(f"warning: {why}; training goes on with the current predictor "
+                     "(llm.on_failure = 'stop' would end the run here)")
+
+    def _write_label_scalars(self, result: RelabelResult) -> None:
+        if self.writer is None:
+            return
+        it, w, totals = max(0, result.iteration), self.writer, self.totals
+        if result.report is not None:
             w.add_scalar("predictor/val_accuracy", result.report.val_accuracy, it)
             kept = [result.report.members[i] for i in result.report.kept]
             w.add_scalar("predictor/train_loss", float(np.mean([m.train_loss for m in kept])), it)
             w.add_scalar("predictor/val_loss", float(np.mean([m.val_loss for m in kept])), it)
             w.add_scalar("predictor/fit_seconds", result.fit_seconds, it)
-            for k, name in enumerate(("label_0", "label_1", "label_2", "label_3")):
-                w.add_scalar(f"labels/{name}", self.totals.labels[k], it)
-            w.add_scalar("labels/errors", self.totals.errors, it)
-            w.add_scalar("labels/ties", self.totals.ties, it)
-            w.add_scalar("labels/dataset_size", len(result.dataset), it)
-            w.add_scalar("llm/prompt_tokens", self.totals.prompt_tokens, it)
-            w.add_scalar("llm/completion_tokens", self.totals.completion_tokens, it)
-            w.add_scalar("llm/cost_usd", self.totals.cost_usd, it)
-            if result.batch.agreement is not None:
-                w.add_scalar("labels/scripted_agreement", result.batch.agreement, it)
+        for k, name in enumerate(("label_0", "label_1", "label_2", "label_3")):
+            w.add_scalar(f"labels/{name}", totals.labels[k], it)
+        for name in ("errors", "ties", "dropped", "request_errors", "failed_prompts", "failed_rounds",
+                     "failed_in_a_row", "usable"):
+            w.add_scalar(f"labels/{name}", getattr(totals, name), it)
+        w.add_scalar("labels/dataset_size", len(self.dataset or []), it)
+        w.add_scalar("llm/prompt_tokens", totals.prompt_tokens, it)
+        w.add_scalar("llm/completion_tokens", totals.completion_tokens, it)
+        if totals.cost is not None:  # an unknown price is not plotted as $0
+            w.add_scalar("llm/cost_usd", totals.cost, it)
+        if result.batch.agreement is not None:
+            w.add_scalar("labels/scripted_agreement", result.batch.agreement, it)
 
     # ------------------------------------------------------------------ relabelling
     def _launch_relabel(self, iteration: int) -> None:
@@ -275,68 +353,97 @@ class Trainer:
                      "next_pair_id": self._next_pair_id, "inflight": self.inflight is not None}
             atomic_write(tmp / "trainer.pt", lambda fh: torch.save(state, fh))
 
-        meta = {"task": self.spec.task.name, "env_steps": self.totals.env_steps, "refits": self.totals.refits,
-                "labels": self.totals.labels, "cost_usd": self.totals.cost_usd,
+        t = self.totals
+        meta = {"task": self.spec.task.name, "env_steps": t.env_steps, "refits": t.refits, "labels": t.labels,
+                "labels_usable": t.usable, "pairs_labelled": t.pairs_labelled, "dropped": t.dropped,
+                "request_errors": t.request_errors, "failed_prompts": t.failed_prompts,
+                "unreadable_replies": t.errors, "failed_rounds": t.failed_rounds,
+                "failed_rounds_in_a_row": t.failed_in_a_row,
+                "cost_usd": t.cost, "cost_known": t.cost_known,  # null, never 0, when a price is unknown
                 "preference": self.pref_enabled, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 "labeller": self.spec.llm.labeller if self.pref_enabled else None}
         return self.run.write_checkpoint(self.iteration + 1, fill, meta)  # named by iterations completed
 
     def restore(self, checkpoint: Path) -> None:
-        """Load everything a checkpoint holds; the next iteration continues after it."""
-        import json
+        """Load everything a checkpoint holds; the next iteration continues after it.
 
+        Every file is read as data only (no unpickling of objects): a damaged or crafted file is a
+        SpecError naming it, and nothing is written before all of them have been read."""
+        from lapp_cli.io import load_tensors
         from lapp_cli.predictor import PreferenceReward
 
-        meta = json.loads((checkpoint / "meta.json").read_text())
-        self.runner.load(str(checkpoint / "policy.pt"))
+        meta = read_meta(checkpoint)
+        load_runner_state(self.runner, checkpoint / "policy.pt")
         self.iteration = int(meta["iteration"]) - 1
-        state = torch.load(checkpoint / "trainer.pt", weights_only=False)
-        torch.set_rng_state(state["torch_rng"])
-        self.rng.bit_generator.state = state["numpy_rng"]
-        random.setstate(state["python_rng"])
-        self.totals = Totals(**state["totals"])
-        self._next_pair_id = int(state["next_pair_id"])
+        self._restore_trainer_state(load_tensors(checkpoint / "trainer.pt", "trainer state"),
+                                    checkpoint / "trainer.pt")
         if (checkpoint / "dataset.npz").is_file():
-            self.dataset = PairSet.load(checkpoint / "dataset.npz")
+            self.dataset = _read_pairs(checkpoint / "dataset.npz")
         if (checkpoint / "pending.npz").is_file():
-            self.pending = [PairSet.load(checkpoint / "pending.npz")]
+            self.pending = [_read_pairs(checkpoint / "pending.npz")]
         if self.pref_listener is not None and (checkpoint / "predictor").is_dir():
             self.pref_listener.set_model(PreferenceReward.load(checkpoint / "predictor"))
-        self._relabel_on_resume = bool(state["inflight"])
+
+    def _restore_trainer_state(self, state: dict, path: Path) -> None:
+        try:
+            torch.set_rng_state(state["torch_rng"])
+            self.rng.bit_generator.state = state["numpy_rng"]
+            random.setstate(state["python_rng"])
+            if not isinstance(state["totals"], Mapping):
+                raise TypeError("totals is not a dictionary")
+            self.totals = Totals.from_state(state["totals"])
+            self._next_pair_id = int(state["next_pair_id"])
+            self._relabel_on_resume = bool(state["inflight"])
+        except KeyError as exc:
+            raise SpecError(path, None, f"damaged trainer state: no {str(exc.args[0])[:40]!r}") from None
+        except (TypeError, ValueError, RuntimeError, OverflowError) as exc:
+            raise SpecError(path, None, f"damaged trainer state ({type(exc).__name__}: {str(exc)[:80]})") from None
 
     # ------------------------------------------------------------------ the loop
     def train(self, resume_from: Path | None = None) -> Path:
         spec = self.spec
         total = spec.train.iterations
         if resume_from is not None:
-            self.restore(resume_from)
+            try:
+                self.restore(resume_from)
+            except BaseException:
+                self.env.close()
+                raise
             self.log(f"resumed from {resume_from}: {self.iteration + 1} iterations done, continuing at iteration "
                      f"{self.iteration + 2}")
         self._make_labeller()
         self._open_writer()
         stop = _StopFlag()
+        failure: LabellingFailed | None = None
         try:
-            if self.pref_enabled and self.pref_listener is not None and self.pref_listener.model is None:
-                self.initial_dataset()
-            if self._relabel_on_resume and self.pending:
-                self._launch_relabel(self.iteration)  # the job a kill interrupted; cached labels cost nothing
-            while self.iteration + 1 < total and not stop.requested:
-                self._one_iteration(self.iteration + 1)
-                if (self.iteration + 1) % spec.train.save_interval == 0:
-                    self.save()
-            self._collect_relabel(wait=True)
-        except KeyboardInterrupt:
-            self.log("interrupted: writing a checkpoint (an unfinished relabel job's pairs stay pending)")
-            stop.requested = True
-        finally:
-            stop.restore()
-        path = self.save()
-        self.pool.shutdown(wait=False, cancel_futures=True)
-        if self.writer is not None:
-            self.writer.close()
-        self.env.close()
+            try:
+                if self.pref_enabled and self.pref_listener is not None and self.pref_listener.model is None:
+                    self.initial_dataset()
+                if self._relabel_on_resume and self.pending:
+                    self._launch_relabel(self.iteration)  # the job a kill interrupted; cached labels cost nothing
+                while self.iteration + 1 < total and not stop.requested:
+                    self._one_iteration(self.iteration + 1)
+                    if (self.iteration + 1) % spec.train.save_interval == 0:
+                        self.save()
+                self._collect_relabel(wait=True)
+            except KeyboardInterrupt:
+                self.log("interrupted: writing a checkpoint (an unfinished relabel job's pairs stay pending)")
+                stop.requested = True
+            except LabellingFailed as exc:
+                failure = exc
+            finally:
+                stop.restore()
+            path = self.save()
+        finally:  # also on errors: no thread, event file or simulator is left open
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            if self.writer is not None:
+                self.writer.close()
+            self.env.close()
         if stop.requested:
             raise KeyboardInterrupt
+        if failure is not None:
+            failure.checkpoint = path
+            raise failure
         return path
 
     def _one_iteration(self, it: int) -> None:
@@ -382,8 +489,10 @@ class Trainer:
             "steps_per_s": steps * self.env.num_envs / (t2 - t0), "collect_s": t1 - t0, "update_s": t2 - t1,
             "env_s": env_seconds, "physics_s": self.env.physics_seconds - physics0,
             "pref_inference_s": (self.pref_listener.seconds - pref0) if self.pref_listener is not None else 0.0,
-            "labels": self.totals.pairs_labelled, "cost_usd": self.totals.cost_usd,
-            "cost_known": self.totals.cost_known, "refits": self.totals.refits,
+            "labels": self.totals.usable, "dropped": self.totals.dropped,
+            "request_errors": self.totals.request_errors, "failed_prompts": self.totals.failed_prompts,
+            "failed_in_a_row": self.totals.failed_in_a_row,
+            "cost_usd": self.totals.cost_usd, "cost_known": self.totals.cost_known, "refits": self.totals.refits,
             "relabel_running": self.inflight is not None,
             "next_relabel": (spec.preference.relabel_interval - (it + 1) % spec.preference.relabel_interval)
             if self.pref_enabled else None,
@@ -416,6 +525,15 @@ class Trainer:
                     merged.setdefault(key, []).append(float(value))
         for key, values in merged.items():
             w.add_scalar(key.lstrip("/"), float(np.mean(values)), it)
+
+
+def _read_pairs(path: Path) -> PairSet:
+    """A checkpoint's pairs file; a damaged one is a SpecError naming it."""
+    try:
+        return PairSet.load(path)
+    except (ValueError, OSError, EOFError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as exc:
+        message = str(exc).removeprefix(f"{path}: ").splitlines()[0] if str(exc) else type(exc).__name__
+        raise SpecError(path, None, f"cannot read the pairs file: {message[:200]}") from None
 
 
 class _StopFlag:

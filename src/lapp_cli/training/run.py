@@ -1,16 +1,22 @@
-"""`lapp train`: resolve the spec (or the resumed run's), create the run directory, run the Trainer."""
+"""`lapp train`: resolve the spec (or the resumed run's), create the run directory, run the Trainer.
+
+Only one process writes a run: its lock is taken before anything is read for a resume and held until the
+process is done.  A resume starts from the newest complete checkpoint and refuses a run whose checkpoint
+folders are all damaged (starting over would overwrite them).
+"""
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
 from rich.console import Console
+from rich.text import Text
 
+from lapp_cli.io import check_writable
 from lapp_cli.spec import SpecError, dumps_toml, find_file, load_task
 from lapp_cli.spec.models import TaskSpec
-from lapp_cli.training.rundir import RunDir
+from lapp_cli.training.rundir import RunDir, read_meta
 
 
 def _new_run(spec: TaskSpec) -> RunDir:
@@ -24,42 +30,88 @@ def _new_run(spec: TaskSpec) -> RunDir:
     return run
 
 
+def _say(console: Console, message: str) -> None:
+    """Plain text: paths and messages may hold brackets that rich would read as markup ("[/x]")."""
+    console.print(message, markup=False, highlight=False, soft_wrap=True)
+
+
+def _find_resumed(task: str | None, resume: str, overrides: list[str]) -> tuple[RunDir, TaskSpec]:
+    from lapp_cli.tasks import resolve_task
+
+    root, name = "runs", None
+    if task is not None:  # `lapp train plane --resume latest`: newest run of that task
+        task_spec = load_task(resolve_task(task))
+        root, name = task_spec.train.run_dir, task_spec.task.name
+    run = RunDir.find(resume, root=root, task=name)
+    return run, load_task(run.spec_file, overrides)
+
+
+def check_labeller_ready(spec: TaskSpec) -> None:
+    """What an LLM labeller needs and can be checked offline, before any rollout: the key variable is set
+    and no setting lost its credential to redaction (a resumed run's api_base)."""
+    import os
+
+    from lapp_cli.labels import is_llm
+    from lapp_cli.spec.loader import check_sendable
+
+    if not spec.preference.enabled or not is_llm(spec.llm.labeller):
+        return
+    check_sendable(spec)
+    name = spec.llm.api_key_env
+    if name is not None and not os.environ.get(name):
+        raise SpecError(getattr(spec, "_source", None), "llm.api_key_env",
+                        f"environment variable {name} is not set (export it before training)")
+
+
 def run_training(task: str | None, overrides: list[str], resume: str | None, console: Console) -> int:
     from lapp_cli.tasks import resolve_task
 
-    checkpoint = None
     if resume is not None:
-        root = "runs"
-        if task is not None:  # `lapp train plane --resume latest`: newest run of that task
-            root = load_task(resolve_task(task)).train.run_dir
-        run = RunDir.find(resume, root=root, task=None if task is None else load_task(resolve_task(task)).task.name)
-        spec = load_task(run.spec_file, overrides)
-        checkpoint = run.latest_checkpoint()
+        run, spec = _find_resumed(task, resume, overrides)
+        check_labeller_ready(spec)
     else:
         if task is None:
             raise SpecError(None, "TASK", "give a task name or file, or --resume RUN")
         spec = load_task(resolve_task(task), overrides)
+        check_labeller_ready(spec)
+        check_writable(spec.train.run_dir, "train.run_dir (--run-dir)", directory=True)
         run = _new_run(spec)
+    with run.lock(log=lambda message: _say(console, message)):
+        checkpoint = None
+        if resume is not None:
+            checkpoint, note = run.resume_point()  # SpecError when every checkpoint is damaged
+            for stale in run.clean_temporary():
+                _say(console, f"removed {stale.name}, left by a save that was killed")
+            if note:
+                _say(console, note)
+        return _train(spec, run, checkpoint, console)
 
+
+def _train(spec: TaskSpec, run: RunDir, checkpoint: Path | None, console: Console) -> int:
     import torch  # noqa: F401  (heavy imports start here, after the spec is known to be valid)
 
     from lapp_cli.labels import LabellerError
     from lapp_cli.training.display import TrainDisplay
-    from lapp_cli.training.loop import Trainer, TrainingError
+    from lapp_cli.training.loop import LabellingFailed, Trainer, TrainingError
 
-    console.print(f"run directory: {run.path}", soft_wrap=True)
-    start = 0 if checkpoint is None else int(json.loads((checkpoint / "meta.json").read_text())["iteration"])
+    _say(console, f"run directory: {run.path}")
+    start = 0 if checkpoint is None else int(read_meta(checkpoint)["iteration"])
     display = TrainDisplay(console, spec.task.name, start)
     with display:
         trainer = Trainer(spec, run, on_iteration=display.update, log=display.log)
         try:
             final = trainer.train(resume_from=checkpoint)
         except KeyboardInterrupt:
-            console.print(f"stopped; checkpoint written. Continue with: lapp train --resume {run.path}", soft_wrap=True)
+            _say(console, f"stopped; checkpoint written. Continue with: lapp train --resume {run.path}")
             return 130
-        except (TrainingError, LabellerError) as exc:
-            console.print(f"[red]error[/red]: {exc}", soft_wrap=True)
-            console.print(f"the run directory keeps what was done: {run.path}", soft_wrap=True)
+        except LabellingFailed as exc:
+            console.print(Text("error", style="red") + Text(f": {exc}"), soft_wrap=True)
+            _say(console, f"checkpoint written: {exc.checkpoint}. Fix the labeller, then continue with: "
+                 f"lapp train --resume {run.path}")
             return 1
-    console.print(f"done: {final}", soft_wrap=True)
+        except (TrainingError, LabellerError) as exc:
+            console.print(Text("error", style="red") + Text(f": {exc}"), soft_wrap=True)
+            _say(console, f"the run directory keeps what was done: {run.path}")
+            return 1
+    _say(console, f"done: {final}")
     return 0
