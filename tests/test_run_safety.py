@@ -310,10 +310,11 @@ def test_unwritable_outputs_fail_before_any_work(run: RunDir, tmp_path: Path) ->
 # --- 6. labelling failures during training are visible ------------------------------------------------
 
 
-def fail_after(ok: int) -> LoopbackServer:
-    """A server that answers the first ``ok`` requests, then rate limits every one (HTTP 429)."""
+def fail_after(ok: int, fault: object = ("status", 429, {})) -> LoopbackServer:
+    """A server that answers the first ``ok`` requests, then fails every one (default: rate limits, HTTP 429;
+    ``"hang"``: never answers, so each request times out)."""
     server = LoopbackServer()
-    server.faults.extend([None] * ok + [("status", 429, {})] * 100)
+    server.faults.extend([None] * ok + [fault] * 100)
     return server
 
 
@@ -351,13 +352,15 @@ def test_failed_relabel_rounds_are_counted_and_stop_the_run(tmp_path: Path) -> N
     assert scalars["labels/failed_prompts"][1][-1] == 2 and "llm/cost_usd" not in scalars
 
 
-def test_failed_rounds_warn_and_training_goes_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("fault", [("status", 429, {}), "hang"], ids=["rate-limited", "timed-out"])
+def test_failed_rounds_warn_and_training_goes_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 fault: object) -> None:
     monkeypatch.setenv("LAPP_TEST_KEY", "sk-loopback-fake")
     logged: list[str] = []
-    with fail_after(INITIAL_PROMPTS) as server:
+    with fail_after(INITIAL_PROMPTS, fault) as server:
         spec = load_task(TASKS / "plane.toml", [*SMALL, *llm_settings(server, tmp_path), "train.iterations=3",
                                                 "train.save_interval=3", "llm.max_failed_rounds=2",
-                                                f"train.run_dir={str(tmp_path / 'runs')!r}"])
+                                                "llm.timeout_s=0.5", f"train.run_dir={str(tmp_path / 'runs')!r}"])
         trainer = Trainer(spec, _new_run(spec), log=logged.append)
         final = trainer.train()
     warned = [line for line in logged if line.startswith("warning: ")]
@@ -365,6 +368,8 @@ def test_failed_rounds_warn_and_training_goes_on(tmp_path: Path, monkeypatch: py
     assert trainer.totals.refits == 1  # failed rounds keep the predictor: no refit on the same data
     meta = json.loads((final / "meta.json").read_text())
     assert meta["iteration"] == 3 and meta["failed_rounds"] == 3 and meta["request_errors"] == 3
+    expected = "Timeout" if fault == "hang" else "HTTP 429"
+    assert any("labelling: " in line and expected in line for line in logged), logged
 
 
 # --- 7. a metric over an empty episode ------------------------------------------------------------
