@@ -13,10 +13,10 @@ from __future__ import annotations
 import importlib.metadata
 from typing import Any
 
-from backends.base import Backend, StepResult
+from lapp_backends.base import Backend, StepResult
 
 GROUP = "lapp.simulators"
-_BUILTIN = {"mujoco": "backends.mujoco:MujocoBackend", "pybullet": "backends.pybullet:PybulletBackend"}
+_BUILTIN = {"mujoco": "lapp_backends.mujoco:MujocoBackend", "pybullet": "lapp_backends.pybullet:PybulletBackend"}
 
 
 def available() -> dict[str, str]:

@@ -7,13 +7,13 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-
-from backends.base import StepResult
-from backends.rotations import from_pitch
+from lapp_backends.base import StepResult
+from lapp_backends.rotations import from_pitch
 
 if TYPE_CHECKING:
-    from backends.streams import EnvStreams
-    from backends.terrain import Terrain
+    from lapp_backends.streams import EnvStreams
+    from lapp_backends.terrain import Terrain
+
     from lapp_cli.spec.models import ControlSpec, SimSpec, TerminationSpec
 
 

@@ -23,9 +23,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import torch
+from lapp_backends.mujoco import MujocoBackend
 from mujoco import batch as mj_batch
 
-from backends.mujoco import MujocoBackend
 from lapp_cli.env import TaskEnv
 from lapp_cli.spec import load_task
 

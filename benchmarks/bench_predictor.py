@@ -111,7 +111,7 @@ def bench_accuracy(args: argparse.Namespace, feats: np.ndarray, labels: np.ndarr
 
 def env_step_ms(num_envs: int) -> float | None:
     try:
-        from backends.mujoco import MujocoBackend
+        from lapp_backends.mujoco import MujocoBackend
 
         backend = MujocoBackend(SimSpec(num_envs=num_envs))
     except Exception as exc:  # the backend may not exist yet in this checkout

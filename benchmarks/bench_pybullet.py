@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from lapp_backends.pybullet import PybulletBackend
+from lapp_backends.pybullet.backend import MAX_ROBOTS_PER_CLIENT
 
-from backends.pybullet import PybulletBackend
-from backends.pybullet.backend import MAX_ROBOTS_PER_CLIENT
 from lapp_cli.env import TaskEnv
 from lapp_cli.spec import load_task
 

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from backends.common import update_feet_air
+from lapp_backends.common import update_feet_air
 
 DT = 0.02
 

@@ -91,7 +91,7 @@ def test_third_party_backend_found_by_entry_point(tmp_path: Path) -> None:
     env = {"PYTHONPATH": str(site), "PATH": str(Path(sys.executable).parent)}
     out = lapp("tasks", "validate", str(task), env=env)
     assert out.returncode == 0, out.stderr
-    code = "import backends; cls = backends.load_backend_class('toysim'); print(cls.__module__, cls.name)"
+    code = "import lapp_backends; cls = lapp_backends.load_backend_class('toysim'); print(cls.__module__, cls.name)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert out.stdout.strip() == "toysim toy", out.stderr
     out = lapp("tasks", "validate", str(task))  # without the package: a clear error

@@ -9,11 +9,11 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from lapp_backends.base import Backend
+from lapp_backends.mujoco import MujocoBackend
+from lapp_backends.mujoco.model import geom_xml, option_xml, restitution_solref
+from lapp_backends.robots import load_robot
 
-from backends.base import Backend
-from backends.mujoco import MujocoBackend
-from backends.mujoco.model import geom_xml, option_xml, restitution_solref
-from backends.robots import load_robot
 from lapp_cli.spec.models import SimSpec
 from lapp_cli.state import STATE_VARIABLES
 

@@ -7,11 +7,11 @@ import importlib.util
 import mujoco
 import numpy as np
 import pytest
+from lapp_backends.mujoco.menagerie import robot_from_model
+from lapp_backends.mujoco.model import build_mjcf, restitution_solref
+from lapp_backends.robots import load_robot
+from lapp_backends.terrain import build_terrain
 
-from backends.mujoco.menagerie import robot_from_model
-from backends.mujoco.model import build_mjcf, restitution_solref
-from backends.robots import load_robot
-from backends.terrain import build_terrain
 from lapp_cli.spec.models import SimSpec
 from lapp_cli.state import JOINTS
 
@@ -60,7 +60,7 @@ def test_a_compiled_model_reads_back_into_the_same_description() -> None:
 
 
 def test_menagerie_robot_needs_its_package() -> None:
-    from backends.mujoco import MujocoBackend
+    from lapp_backends.mujoco import MujocoBackend
 
     sim = SimSpec(num_envs=1, robot="menagerie:unitree_go2")
     if importlib.util.find_spec("mujoco_menagerie") is None:

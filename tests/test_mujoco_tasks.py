@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from lapp_backends.mujoco import MujocoBackend
 
-from backends.mujoco import MujocoBackend
 from lapp_cli.spec import load_task
 
 torch.set_num_threads(1)

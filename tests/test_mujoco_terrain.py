@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from lapp_backends.mujoco import MujocoBackend
+from lapp_backends.terrain import PLATFORM, build_terrain
 
-from backends.mujoco import MujocoBackend
-from backends.terrain import PLATFORM, build_terrain
 from lapp_cli.spec.models import SimSpec, TerrainSpec
 
 torch.set_num_threads(1)

@@ -9,12 +9,12 @@ import numpy as np
 import pybullet as p
 import pytest
 import torch
+from lapp_backends.base import Backend
+from lapp_backends.pybullet import PybulletBackend
+from lapp_backends.pybullet.terrain import TERRAIN_GROUP
+from lapp_backends.pybullet.urdf import build_urdf, quat_to_rpy
+from lapp_backends.robots import load_robot
 
-from backends.base import Backend
-from backends.pybullet import PybulletBackend
-from backends.pybullet.terrain import TERRAIN_GROUP
-from backends.pybullet.urdf import build_urdf, quat_to_rpy
-from backends.robots import load_robot
 from lapp_cli.spec import SpecError
 from lapp_cli.spec.models import SimSpec
 from lapp_cli.state import STATE_VARIABLES

@@ -20,10 +20,10 @@ import re
 import numpy as np
 import pytest
 import torch
+from lapp_backends.mujoco import MujocoBackend
+from lapp_backends.pybullet import PybulletBackend
+from lapp_backends.robots import ROBOTS_DIR
 
-from backends.mujoco import MujocoBackend
-from backends.pybullet import PybulletBackend
-from backends.robots import ROBOTS_DIR
 from lapp_cli.spec.models import SimSpec
 from lapp_cli.state import STATE_VARIABLES
 

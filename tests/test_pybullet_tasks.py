@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lapp_backends.pybullet import PybulletBackend
+from lapp_backends.pybullet.support import SUPPORTED_TERRAINS
 
-from backends.pybullet import PybulletBackend
-from backends.pybullet.support import SUPPORTED_TERRAINS
 from lapp_cli.env import TaskEnv
 from lapp_cli.spec import SpecError, load_task
 from lapp_cli.training.loop import Trainer

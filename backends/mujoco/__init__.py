@@ -1,5 +1,5 @@
 """MuJoCo simulator backend: our own Go2 MJCF, terrains, batched stepping, the named state."""
 
-from backends.mujoco.backend import MujocoBackend
+from lapp_backends.mujoco.backend import MujocoBackend
 
 __all__ = ["MujocoBackend"]

@@ -18,10 +18,8 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 import torch
-from mujoco import batch as mj_batch
-
-from backends.base import StepResult
-from backends.common import (
+from lapp_backends.base import StepResult
+from lapp_backends.common import (
     begin_step,
     draw_spawn,
     env_rows,
@@ -30,11 +28,13 @@ from backends.common import (
     start_episodes,
     update_previous_step_entries,
 )
-from backends.mujoco.model import compile_model, restitution_solref, sensor_index
-from backends.robots import Robot, load_robot
-from backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
-from backends.streams import EnvStreams
-from backends.terrain import build_terrain
+from lapp_backends.mujoco.model import compile_model, restitution_solref, sensor_index
+from lapp_backends.robots import Robot, load_robot
+from lapp_backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
+from lapp_backends.streams import EnvStreams
+from lapp_backends.terrain import build_terrain
+from mujoco import batch as mj_batch
+
 from lapp_cli.state import STATE_VARIABLES
 
 if TYPE_CHECKING:
@@ -63,7 +63,7 @@ def available_cores() -> int:
 def resolve_robot(name: str) -> Robot:
     """``go2`` (or another file in backends/robots), or ``menagerie:<name>`` when that package is there."""
     if name.startswith("menagerie:"):
-        from backends.mujoco.menagerie import load_menagerie_robot
+        from lapp_backends.mujoco.menagerie import load_menagerie_robot
 
         return load_menagerie_robot(name.partition(":")[2])
     return load_robot(name)

@@ -12,8 +12,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
-
-from backends.robots import Body, ContactParams, Geom, Joint, Robot
+from lapp_backends.robots import Body, ContactParams, Geom, Joint, Robot
 
 _TYPES = {int(mujoco.mjtGeom.mjGEOM_BOX): ("box", 3), int(mujoco.mjtGeom.mjGEOM_CYLINDER): ("cylinder", 2),
           int(mujoco.mjtGeom.mjGEOM_SPHERE): ("sphere", 1)}

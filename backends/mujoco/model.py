@@ -27,9 +27,9 @@ import numpy as np
 
 if TYPE_CHECKING:
     import mujoco
+    from lapp_backends.robots import Body, Geom, Robot
+    from lapp_backends.terrain import Terrain
 
-    from backends.robots import Body, Geom, Robot
-    from backends.terrain import Terrain
     from lapp_cli.spec.models import SimSpec
 
 HFIELD_BASE_DEPTH = 0.5  # m of solid below the height field's lowest point

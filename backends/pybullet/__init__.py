@@ -13,7 +13,7 @@ __all__ = ["PybulletBackend"]
 
 def __getattr__(name: str) -> Any:
     if name == "PybulletBackend":
-        from backends.pybullet.backend import PybulletBackend
+        from lapp_backends.pybullet.backend import PybulletBackend
 
         return PybulletBackend
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -38,9 +38,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pybullet as p
 import torch
-
-from backends.base import StepResult
-from backends.common import (
+from lapp_backends.base import StepResult
+from lapp_backends.common import (
     begin_step,
     draw_spawn,
     env_rows,
@@ -49,15 +48,16 @@ from backends.common import (
     start_episodes,
     update_previous_step_entries,
 )
-from backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, default_pose
-from backends.pybullet.frames import InertialFrame, wxyz_to_xyzw, xyzw_to_wxyz
-from backends.pybullet.support import check_supported
-from backends.pybullet.terrain import ROBOT_GROUP, TERRAIN_GROUP, add_terrain
-from backends.pybullet.urdf import VELOCITY_LIMIT, build_urdf
-from backends.robots import Robot, load_robot
-from backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
-from backends.streams import EnvStreams
-from backends.terrain import build_terrain
+from lapp_backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, default_pose
+from lapp_backends.pybullet.frames import InertialFrame, wxyz_to_xyzw, xyzw_to_wxyz
+from lapp_backends.pybullet.support import check_supported
+from lapp_backends.pybullet.terrain import ROBOT_GROUP, TERRAIN_GROUP, add_terrain
+from lapp_backends.pybullet.urdf import VELOCITY_LIMIT, build_urdf
+from lapp_backends.robots import Robot, load_robot
+from lapp_backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
+from lapp_backends.streams import EnvStreams
+from lapp_backends.terrain import build_terrain
+
 from lapp_cli.state import STATE_VARIABLES
 
 if TYPE_CHECKING:

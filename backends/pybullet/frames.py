@@ -9,8 +9,7 @@ w x y z as in ``backends.rotations``; PyBullet's own order x y z w only at the A
 from __future__ import annotations
 
 import numpy as np
-
-from backends.rotations import rotate
+from lapp_backends.rotations import rotate
 
 
 def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ def check_supported(sim: SimSpec, file: str | None = None) -> None:
                         f"(supported: {', '.join(SUPPORTED_TERRAINS)})")
     if sim.robot.startswith("menagerie:"):
         raise SpecError(file, "sim.robot", f"robot {sim.robot!r} is not supported on pybullet: menagerie models "
-                        "are MJCF files; use a robot description from backends/robots (e.g. 'go2')")
+                        "are MJCF files; use a robot description from lapp_backends/robots (e.g. 'go2')")
 
 
 __all__ = ["SUPPORTED_TERRAINS", "check_supported"]

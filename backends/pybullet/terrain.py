@@ -20,7 +20,7 @@ import numpy as np
 import pybullet as p
 
 if TYPE_CHECKING:
-    from backends.terrain import HeightField, Terrain
+    from lapp_backends.terrain import HeightField, Terrain
 
 ROBOT_GROUP = 1
 TERRAIN_GROUP = 2

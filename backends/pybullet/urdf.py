@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from xml.sax.saxutils import quoteattr
 
 if TYPE_CHECKING:
-    from backends.robots import Body, Geom, Robot
+    from lapp_backends.robots import Body, Geom, Robot
 
 VELOCITY_LIMIT = 1000.0  # rad/s written into the URDF; the explosion check catches anything near it
 

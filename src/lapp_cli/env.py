@@ -47,8 +47,7 @@ class TaskEnv:
     def __init__(self, spec: TaskSpec, device: str = "cpu", obs_noise: bool = True,
                  backend_factory: Callable[..., Any] | None = None) -> None:
         import torch
-
-        from backends import load_backend_class
+        from lapp_backends import load_backend_class
 
         self.spec = spec
         factory = backend_factory or load_backend_class(spec.sim.backend)

@@ -38,8 +38,7 @@ class LabellingFailed(RuntimeError):
 def rollout_pairs(spec: TaskSpec, num_pairs: int, seed: int | None = None) -> PairSet:
     """Pairs from a short rollout of the task's backend with a uniformly random policy."""
     import torch
-
-    from backends import load_backend_class
+    from lapp_backends import load_backend_class
 
     T = spec.prompt.segment_length
     num_envs = max(2 * num_pairs, 2)

@@ -449,7 +449,7 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
         problems.append((("sim", "backend"), f"unknown backend {spec.sim.backend!r}"
                          f"{close_match(spec.sim.backend, backends)}; installed: {', '.join(backends)}"))
     elif spec.sim.backend == "pybullet":  # what PyBullet cannot build is a spec error, not a crash at run time
-        from backends.pybullet.support import check_supported
+        from lapp_backends.pybullet.support import check_supported
 
         try:
             check_supported(spec.sim, file)
