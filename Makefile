@@ -6,7 +6,7 @@ STAMP := $(VENV)/.lapp-installed
 TORCH ?= torch==2.13.0
 PYTHON ?= python3
 
-.PHONY: setup test train lint bench clean-venv
+.PHONY: setup test wheel-check train lint bench clean-venv
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,10 @@ setup: $(STAMP)
 
 test: setup
 	$(VENV)/bin/pytest -q
+
+# Build the wheel, install it in a clean temporary venv ($(TORCH) first) and run lapp from an empty folder.
+wheel-check: setup
+	BUILD_PYTHON=$(PY) PYTHON=$(PYTHON) TORCH="$(TORCH)" bash .ci/wheel_check.sh
 
 # A short plane run with the offline scripted teacher and the CPU-sized predictor (a few minutes on 2 cores).
 # Longer runs: `make train TRAIN_ARGS="--iterations 300"` or call `lapp train` directly.

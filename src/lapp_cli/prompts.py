@@ -60,9 +60,6 @@ def template_path(spec: TaskSpec) -> Path:
     source = Path(getattr(spec, "_source", None) or Path.cwd() / "task.toml")
     found = find_file(spec.prompt.template, source)
     if found is None:
-        shipped = Path(__file__).resolve().parents[2] / spec.prompt.template
-        if shipped.is_file():
-            return shipped
         raise FileNotFoundError(f"prompt template {spec.prompt.template!r} not found")
     return found
 

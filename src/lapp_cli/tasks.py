@@ -8,13 +8,23 @@ from pathlib import Path
 from lapp_cli.spec.errors import SpecError
 
 
+def shipped_dir() -> Path:
+    """The folder holding the shipped ``tasks/`` and ``prompts/``: ``lapp_cli/data`` in an installed wheel
+    (pyproject.toml maps the top-level folders there), else the root of the source checkout (editable installs)."""
+    here = Path(__file__).resolve().parent
+    installed = here / "data"
+    if (installed / "tasks").is_dir():
+        return installed
+    return here.parents[1]
+
+
 def task_dirs() -> list[Path]:
-    """Where task names are looked up: $LAPP_TASKS_DIR, ./tasks, then the tasks shipped beside the source."""
+    """Where task names are looked up: $LAPP_TASKS_DIR, ./tasks, then the shipped tasks (``shipped_dir()``)."""
     dirs = []
     if os.environ.get("LAPP_TASKS_DIR"):
         dirs.append(Path(os.environ["LAPP_TASKS_DIR"]))
     dirs.append(Path.cwd() / "tasks")
-    dirs.append(Path(__file__).resolve().parents[2] / "tasks")
+    dirs.append(shipped_dir() / "tasks")
     seen: list[Path] = []
     for d in dirs:
         if d.is_dir() and d.resolve() not in seen:
