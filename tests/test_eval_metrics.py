@@ -83,7 +83,9 @@ def test_every_row_and_condition_names_a_registry_metric_with_valid_params() -> 
     for rows in em.GROUPS.values():
         for row in rows:
             METRICS.get(row.metric).resolve_params(dict(row.params))
-    for rule in em.SUCCESS.values():
+    rules = [rule for path in sorted(TASKS.glob("*.toml")) if (rule := em.success_rule(load_task(path)))]
+    assert rules, "some shipped task defines [eval.success]"
+    for rule in rules:
         for cond in rule.conditions:
             METRICS.get(cond.metric).resolve_params(dict(cond.params))
     labels = [row.label for rows in em.GROUPS.values() for row in rows]
@@ -156,7 +158,7 @@ def test_backflip_success_rule(backflip) -> None:
     assert out["success_rate"]["values"] == [1.0, 0.0, 0.0, 0.0, 0.0]
     assert out["success_rate"]["mean"] == pytest.approx(0.2)
     np.testing.assert_allclose(out["backflip_rotation"]["values"], [360, 180, 360, 360, 450], atol=1e-6)
-    assert em.success_rule(backflip) is em.SUCCESS["backflip"]
+    assert em.success_rule(backflip) == em.success_rule(load_task(TASKS / "backflip.toml"))  # from the task file
 
 
 # --- the recorder ---------------------------------------------------------------------------------

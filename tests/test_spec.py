@@ -121,10 +121,10 @@ def test_unknown_names_are_spec_errors(task_dir: Path) -> None:
     cases = {
         '[reward]\ntracking_lin_vell = { weight = 1.0 }\n': ("reward.tracking_lin_vell", "tracking_lin_vel"),
         '[reward]\ntracking_lin_vel = { weight = 1.0, sigmaa = 0.2 }\n': ("reward.tracking_lin_vel", "sigma"),
-        '[state]\npredictor = ["base_lin_vell"]\n': ("state.predictor[0]", "base_lin_vel"),
+        '[state.predictor]\nbase_lin_vell = { order = 70 }\n': ("state.predictor.base_lin_vell", "base_lin_vel"),
         '[sim]\nbackend = "mujocoo"\n': ("sim.backend", "mujoco"),
-        '[[teacher.criteria]]\nmetric = "sync_eror"\nweight = 1.0\n': ("teacher.criteria[0].metric",
-                                                                       "sync_error"),
+        '[teacher.criteria]\nsync = { metric = "sync_eror", weight = 1.0, order = 60 }\n': (
+            "teacher.criteria.sync.metric", "sync_error"),
     }
     for body, (key, suggestion) in cases.items():
         path = write(task_dir / "t.toml", f'[task]\nname = "t"\nextends = "plane.toml"\n{body}')

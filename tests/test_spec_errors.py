@@ -57,13 +57,13 @@ def test_every_validation_problem_is_reported_with_its_key(task_dir: Path) -> No
 def test_every_name_problem_is_reported(task_dir: Path) -> None:
     path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n'
                  '[reward]\ntracking_lin_vell = { weight = 1.0 }\n'
-                 '[state]\npredictor = ["base_lin_vell", "command", "feet_contact"]\n'
-                 '[[teacher.criteria]]\nmetric = "sync_eror"\nweight = 1.0\n')
+                 '[state.predictor]\nbase_lin_vell = { order = 70 }\nfeet_contact = { order = 80 }\n'
+                 '[teacher.criteria]\nsync = { metric = "sync_eror", weight = 1.0, order = 60 }\n')
     found = {key: msg for _, key, msg in problems(path)}
-    assert set(found) == {"reward.tracking_lin_vell", "state.predictor[0]", "state.predictor[2]",
-                          "teacher.criteria[0].metric"}, found
+    assert set(found) == {"reward.tracking_lin_vell", "state.predictor.base_lin_vell",
+                          "state.predictor.feet_contact", "teacher.criteria.sync.metric"}, found
     assert "did you mean 'tracking_lin_vel'" in found["reward.tracking_lin_vell"]
-    assert "did you mean 'feet_contacts'" in found["state.predictor[2]"]
+    assert "did you mean 'feet_contacts'" in found["state.predictor.feet_contact"]
 
 
 def test_bad_overrides_are_reported_with_the_files_problems(task_dir: Path) -> None:
@@ -77,14 +77,14 @@ def test_bad_overrides_are_reported_with_the_files_problems(task_dir: Path) -> N
 
 def test_errors_name_the_file_that_holds_the_key(task_dir: Path) -> None:
     parent = write(task_dir / "parent.toml", '[task]\nname = "parent"\nextends = "plane.toml"\n'
-                   '[sim]\nnum_envs = 0\n[sim.solver]\niteration = 4\n[[state.llm]]\nname = 7\n')
+                   '[sim]\nnum_envs = 0\n[sim.solver]\niteration = 4\n[state.llm.command]\ndecimals = "x"\n')
     child = write(task_dir / "child.toml", '[task]\nname = "child"\nextends = "parent.toml"\n'
                   '[sim]\ndt = -1\n[preference]\nbeta = "x"\n')
     plane = write(task_dir / "plane.toml", (TASKS / "plane.toml").read_text().replace(
         "num_envs = ", "num_envs = 4\nbogus_key = 1\n# num_envs = ", 1))
     found = {key: file for file, key, _ in problems(child, ["ppo.lam=2"])}
     assert found == {"sim.num_envs": str(parent), "sim.solver.iteration": str(parent),
-                     "state.llm[0].name": str(parent),  # list items belong to the file holding the list
+                     "state.llm.command.decimals": str(parent),  # the file holding the entry's key
                      "sim.dt": str(child), "preference.beta": str(child),
                      "sim.bogus_key": str(plane),  # the grandparent
                      "ppo.lam": "--set"}
@@ -97,9 +97,9 @@ def test_name_errors_in_a_parent_name_the_parent(task_dir: Path) -> None:
     parent = write(task_dir / "parent.toml", '[task]\nname = "parent"\nextends = "plane.toml"\n'
                    '[reward]\ntracking_lin_vell = { weight = 1.0 }\n')
     child = write(task_dir / "child.toml", '[task]\nname = "child"\nextends = "parent.toml"\n'
-                  '[[teacher.criteria]]\nmetric = "sync_eror"\nweight = 1.0\n')
+                  '[teacher.criteria.sync]\nmetric = "sync_eror"\nweight = 1.0\norder = 60\n')
     found = {key: file for file, key, _ in problems(child)}
-    assert found == {"reward.tracking_lin_vell": str(parent), "teacher.criteria[0].metric": str(child)}
+    assert found == {"reward.tracking_lin_vell": str(parent), "teacher.criteria.sync.metric": str(child)}
 
 
 def test_a_replaced_table_belongs_to_the_file_that_replaced_it(task_dir: Path) -> None:

@@ -23,7 +23,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     rich_markup_mode="rich",
 )
-tasks_app = typer.Typer(help="List, show and validate task files.", no_args_is_help=True)
+tasks_app = typer.Typer(help="List, show and validate task files; print their schema.", no_args_is_help=True)
 app.add_typer(tasks_app, name="tasks")
 
 
@@ -96,6 +96,34 @@ def tasks_show(
     console.print(table)
     console.print("LLM sees: " + ", ".join(v.name for v in spec.state.llm))
     console.print("predictor sees: " + ", ".join(spec.state.predictor))
+
+
+@tasks_app.command("schema")
+def tasks_schema(
+    section: Annotated[str | None, typer.Argument(help="Only keys under this dotted prefix (e.g. teacher, "
+                                                  "state.llm, sim.terrain).")] = None,
+) -> None:
+    """Every key a task file can hold: dotted key, type, default and description."""
+    from rich.table import Table
+    from rich.text import Text
+
+    from lapp_cli.spec.models import schema_rows
+
+    rows = schema_rows()
+    if section:
+        prefix = section.strip(".")
+        rows = [r for r in rows if r[0] == prefix or r[0].startswith(prefix + ".")]
+        if not rows:
+            tops = sorted({r[0].split(".")[0] for r in schema_rows()})
+            raise SpecError(None, "SECTION", f"no key under {section!r}; sections: {', '.join(tops)}")
+    table = Table()
+    table.add_column("key", overflow="fold", min_width=min(44, max(len(r[0]) for r in rows)))
+    table.add_column("type", overflow="fold")
+    table.add_column("default", overflow="fold")
+    table.add_column("description", overflow="fold", min_width=24)
+    for row in rows:  # plain text: a description with [brackets] is not rich markup
+        table.add_row(*(Text(cell) for cell in row))
+    _console().print(table)
 
 
 @tasks_app.command("validate")

@@ -9,7 +9,9 @@ counter restarts.
 At the end of each PPO iteration ``end_iteration(it)`` gathers that iteration's windows (every env with a
 full window, plus the windows of episodes that ended during the iteration) as the "latest" candidates,
 and offers them to a bounded reservoir of everything seen ("full_process").  ``sample_pairs`` draws
-pairs of distinct segments from either source and returns a ``PairSet`` (see ``lapp_cli.pairs``).
+pairs of distinct segments with a pair selector from ``PAIR_SELECTORS`` (built in: "latest" and
+"full_process"; installed packages add more through the ``lapp.pair_selectors`` entry-point group) and
+returns a ``PairSet`` (see ``lapp_cli.pairs``).
 
 Torch tensors or numpy arrays go in, float32 numpy comes out; torch is never imported here.
 """
@@ -17,17 +19,15 @@ Torch tensors or numpy arrays go in, float32 numpy comes out; torch is never imp
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from lapp_cli.pairs import PairSet
+from lapp_cli.registry import Registry, close_match
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
-
-Source = Literal["latest", "full_process"]
-
 
 def to_numpy(x: Any) -> np.ndarray:
     """A float32 numpy copy of a torch tensor (any device) or array-like."""
@@ -185,36 +185,81 @@ class SegmentBuffer:
     def pool_count(self) -> int:
         return self._pool_n
 
+    @property
+    def pool(self) -> dict[str, np.ndarray]:
+        """The reservoir's segments: name -> (pool_count, T, *shape)."""
+        return {k: v[: self._pool_n] for k, v in self._pool.items()}
+
     # --- pairs ---------------------------------------------------------------------------------
 
-    def sample_pairs(self, num_pairs: int, source: Source = "latest", iteration: int | None = None) -> PairSet:
-        """``num_pairs`` pairs of two distinct segments from ``source``. With fewer than 2·num_pairs
-        candidates a segment may appear in several pairs, never twice in one pair; with fewer than 2
-        candidates there are no pairs (an empty PairSet)."""
-        if source == "latest":
-            segs, n = self.latest, self.latest_count
-        elif source == "full_process":
-            segs = {k: v[: self._pool_n] for k, v in self._pool.items()}
-            n = self._pool_n
-        else:
-            raise ValueError(f"unknown pair source {source!r}; expected 'latest' or 'full_process'")
+    def sample_pairs(self, num_pairs: int, source: str = "latest", iteration: int | None = None) -> PairSet:
+        """Up to ``num_pairs`` pairs of two distinct segments, chosen by the pair selector named ``source``
+        (``PAIR_SELECTORS``: "latest", "full_process" or a plug-in's).  With fewer than 2 candidates there
+        are no pairs (an empty PairSet)."""
+        segs, chosen = select(source, self, num_pairs)
         it = self.latest_iteration if iteration is None else iteration
-        if n < 2 or num_pairs < 1:
+        if len(chosen) == 0:
             empty = {name: np.zeros((0, 2, self.T, *ring.shape[2:]), dtype=np.float32)
                      for name, ring in self._ring.items()}
             return PairSet(empty, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
                            np.zeros(0, dtype=np.float32), np.zeros((0, 4), dtype=np.int32), self._meta(source))
-        if 2 * num_pairs <= n:
-            chosen = self.rng.choice(n, size=2 * num_pairs, replace=False).reshape(num_pairs, 2)
-        else:
-            chosen = np.stack([self.rng.choice(n, size=2, replace=False) for _ in range(num_pairs)])
         pairs = {name: arr[chosen] for name, arr in segs.items()}
-        ids = np.arange(self.next_pair_id, self.next_pair_id + num_pairs, dtype=np.int64)
-        self.next_pair_id += num_pairs
+        ids = np.arange(self.next_pair_id, self.next_pair_id + len(chosen), dtype=np.int64)
+        self.next_pair_id += len(chosen)
         return PairSet.new(pairs, ids, it, self._meta(source))
 
     def _meta(self, source: str) -> dict[str, Any]:
         return {**self.meta, "segment_length": self.T, "source": source}
+
+
+# --- pair selectors -----------------------------------------------------------------------------------
+# ``fn(buffer, num_pairs) -> (segments, chosen)``: candidate segments name -> (n, T, ...) and the (P, 2)
+# indices into them of each pair's two segments (P <= num_pairs; none when there are too few candidates).
+
+PAIR_SELECTORS = Registry("pair selector")
+
+
+def random_pairs(rng: np.random.Generator, n: int, num_pairs: int) -> np.ndarray:
+    """(P, 2) indices of ``num_pairs`` random pairs of two distinct items of ``n``: no item twice when
+    2·num_pairs <= n, else an item may be in several pairs (never twice in one); (0, 2) when n < 2."""
+    if n < 2 or num_pairs < 1:
+        return np.zeros((0, 2), dtype=np.int64)
+    if 2 * num_pairs <= n:
+        return rng.choice(n, size=2 * num_pairs, replace=False).reshape(num_pairs, 2)
+    return np.stack([rng.choice(n, size=2, replace=False) for _ in range(num_pairs)])
+
+
+@PAIR_SELECTORS.register()
+def latest(buffer: SegmentBuffer, num_pairs: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Random pairs of the last iteration's segments (the paper's default)."""
+    return buffer.latest, random_pairs(buffer.rng, buffer.latest_count, num_pairs)
+
+
+@PAIR_SELECTORS.register()
+def full_process(buffer: SegmentBuffer, num_pairs: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Random pairs of a uniform reservoir of every segment seen in the run (prompt.pool_size of them)."""
+    return buffer.pool, random_pairs(buffer.rng, buffer.pool_count, num_pairs)
+
+
+PAIR_SELECTORS.accept_plugins("lapp.pair_selectors")
+
+
+def select(name: str, buffer: SegmentBuffer, num_pairs: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Run pair selector ``name`` and check what it returns.  ``ValueError`` for an unknown name or a bad answer."""
+    if name not in PAIR_SELECTORS:
+        raise ValueError(f"unknown pair source {name!r}{close_match(name, PAIR_SELECTORS)}; expected one of "
+                         f"{', '.join(PAIR_SELECTORS)}")
+    entry = PAIR_SELECTORS.get(name)
+    segs, chosen = entry.fn(buffer, num_pairs, **entry.params)
+    chosen = np.asarray(chosen)
+    n = next(iter(segs.values())).shape[0] if segs else 0
+    if chosen.size == 0:
+        return segs, np.zeros((0, 2), dtype=np.int64)
+    if (chosen.ndim != 2 or chosen.shape[1] != 2 or not np.issubdtype(chosen.dtype, np.integer)
+            or chosen.min() < 0 or chosen.max() >= n or (chosen[:, 0] == chosen[:, 1]).any()):
+        raise ValueError(f"pair selector {name!r} ({entry.source}) returned {chosen.shape} indices; expected "
+                         f"(P, 2) integers below {n}, two different segments per pair")
+    return segs, chosen
 
 
 def buffer_for(spec: TaskSpec, num_envs: int | None = None, extra_names: Sequence[str] = ()) -> SegmentBuffer:

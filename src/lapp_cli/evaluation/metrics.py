@@ -4,7 +4,8 @@ Each eval metric is a group of rows; a row is one registry metric (``lapp_cli.me
 each whole episode, then summarised over the K episodes (mean, std, min, max).  Nothing is computed here
 that the registry does not define, except the per-episode flags ``fall_rate`` and ``success_rate``.
 
-Success is defined per task, in ``SUCCESS`` below, as conditions on the same registry metrics.
+Success is defined per task, in the task file's ``[eval.success]``, as conditions on the same
+registry metrics.
 
 A metric that has nothing to measure (an episode of zero steps, or all-NaN state) is NaN, with an
 ``EmptyEpisodeWarning``; the summary is then over the episodes that gave a number (``n`` counts them).
@@ -16,7 +17,6 @@ import difflib
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -109,35 +109,38 @@ class SuccessRule:
         return all(c.holds(episode, dt) for c in self.conditions)
 
 
-# The paper's backflip: a full backward turn in the air and a landing on the feet.  330 deg leaves room for
-# a landing that under-rotates a little; upright over the last 0.5 s means it stayed on its feet.
-SUCCESS: dict[str, SuccessRule] = {
-    "backflip": SuccessRule(
-        "at least 330 deg of backward rotation, the base and hips never touching the ground, and upright "
-        "(tilt under ~37 deg) through the last 0.5 s",
-        (Condition("backflip_rotation", ">=", 330.0), Condition("base_contact_rate", "<=", 0.0),
-         Condition("upright", ">=", 1.0, last_s=0.5)),
-    ),
-}
-
 # Recorded for plots beside whatever the metrics need.
 PLOT_STATE = ("feet_contacts", "base_height", "base_rpy", "projected_gravity", "base_pos")
 
 
 def success_rule(spec: TaskSpec) -> SuccessRule | None:
-    """The task's rule, looked up by name, then by the file it extends (a variant of backflip is one)."""
-    if spec.task.name in SUCCESS:
-        return SUCCESS[spec.task.name]
-    if spec.task.extends:
-        return SUCCESS.get(Path(spec.task.extends).stem)
-    return None
+    """The task's ``[eval.success]`` as a rule (its enabled conditions, min before max), or None when the task
+    file (or one it extends) defines none."""
+    success = spec.eval.success
+    if success is None:
+        return None
+    conditions: list[Condition] = []
+    for name, cond in success.conditions.items():
+        if not cond.enabled:
+            continue
+        for op, bound in ((">=", cond.min), ("<=", cond.max)):
+            if bound is not None:
+                conditions.append(Condition(cond.metric or name, op, bound, cond.last_s, dict(cond.params)))
+    if not conditions:
+        return None
+    return SuccessRule(success.description, tuple(conditions), success.no_termination)
+
+
+def rows(name: str) -> tuple[Row, ...]:
+    """The table rows of eval metric ``name``: a named group, or one row of a registry metric (plug-ins too)."""
+    return GROUPS.get(name) or (Row(name, name, ""),)
 
 
 def cannot_compute(name: str, spec: TaskSpec) -> str | None:
     """Why the task cannot compute eval metric ``name``, or None when it can."""
     if name == "success_rate" and success_rule(spec) is None:
-        return (f"success_rate is not defined for task {spec.task.name!r} "
-                f"(defined for: {', '.join(sorted(SUCCESS))})")
+        return (f"success_rate is not defined for task {spec.task.name!r}: its task file has no "
+                "[eval.success] with a condition (tasks/backflip.toml has one)")
     if name == "velocity_tracking" and not spec.sim.commands.enabled:
         return f"task {spec.task.name!r} has no velocity command (sim.commands.enabled = false)"
     return None
@@ -154,7 +157,7 @@ def resolve(names: str | Sequence[str], spec: TaskSpec) -> list[str]:
         if name == "all":
             out += [n for n in NAMES if cannot_compute(n, spec) is None and n not in out]
             continue
-        if name not in NAMES:
+        if name not in NAMES and name not in METRICS:  # any registry metric, plug-ins included, is a row
             close = difflib.get_close_matches(name, [*NAMES, "all"], n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise SpecError(None, "--metric", f"unknown metric {name!r}{hint}; choose from "
@@ -170,7 +173,7 @@ def resolve(names: str | Sequence[str], spec: TaskSpec) -> list[str]:
 def required_state(names: Sequence[str], spec: TaskSpec) -> list[str]:
     """State variables to record so that ``names`` (and the plots) can be computed."""
     wanted: list[str] = list(PLOT_STATE)
-    metrics = [row.metric for n in names for row in GROUPS.get(n, ())]
+    metrics = [row.metric for n in names if n not in FLAGS for row in rows(n)]
     rule = success_rule(spec)
     if "success_rate" in names and rule is not None:
         metrics += [c.metric for c in rule.conditions]
@@ -226,7 +229,7 @@ def summarize(names: Sequence[str], episodes: Episodes, spec: TaskSpec) -> dict[
                                                                        strict=True)]
             out["success_rate"] = stats(np.array(flags, dtype=np.float64), "1", name)
         else:
-            for row in GROUPS[name]:
+            for row in rows(name):
                 values = [metric_value(row.metric, ep, dt, row.params) for ep in episodes.data]
                 out[row.label] = stats(np.array(values), row.unit, name)
     return out

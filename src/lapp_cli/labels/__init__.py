@@ -1,8 +1,13 @@
 """Labelling: reply parsing, majority vote, and the labellers behind one interface.
 
-``make_labeller(spec)`` picks the labeller named by ``llm.labeller``: ``scripted`` (offline, the
-default), ``replay:<labelled pairs file>``, or any litellm model string.  Each has
-``label(pairs, context) -> LabelBatch``.  litellm is imported only when an LLM labeller is built.
+``make_labeller(spec)`` picks the labeller named by ``llm.labeller``: a name in ``LABELLERS`` --
+``scripted`` (offline, the default), ``replay:<labelled pairs file>``, or one an installed package adds
+through the ``lapp.labellers`` entry-point group (``NAME`` or ``NAME:ARG``) -- or else any litellm model
+string.  Each has ``label(pairs, context) -> LabelBatch``.  litellm is imported only when an LLM labeller
+is built.
+
+A ``LABELLERS`` entry is a factory ``fn(spec, arg) -> Labeller``; ``arg`` is the text after ``NAME:``
+("" without one).
 """
 
 from __future__ import annotations
@@ -13,32 +18,53 @@ from typing import TYPE_CHECKING
 from lapp_cli.labels.base import LabelBatch, LabelContext, LabelCounts, Labeller, LabellerError
 from lapp_cli.labels.parse import ReplyError, parse_reply
 from lapp_cli.labels.vote import LABEL_TO_Y, majority, to_y
+from lapp_cli.registry import Entry, Registry
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
 
 REPLAY_PREFIX = "replay:"
+LABELLERS = Registry("labeller")
+
+
+@LABELLERS.register()
+def scripted(spec: TaskSpec, arg: str) -> Labeller:
+    """The offline scripted teacher: ranks each pair by the task's [teacher] criteria."""
+    from lapp_cli.labels.scripted import ScriptedLabeller
+
+    return ScriptedLabeller(spec)
+
+
+@LABELLERS.register()
+def replay(spec: TaskSpec, arg: str) -> Labeller:
+    """replay:FILE: the labels of a labelled pairs file, matched by pair id."""
+    from lapp_cli.labels.replay import ReplayLabeller
+    from lapp_cli.spec.loader import find_file
+
+    source = getattr(spec, "_source", None)
+    found = find_file(arg, Path(source)) if source else None
+    return ReplayLabeller(found or arg)
+
+
+LABELLERS.accept_plugins("lapp.labellers")
+
+
+def labeller_entry(labeller: str) -> tuple[Entry, str] | None:
+    """The ``LABELLERS`` entry and argument ``labeller`` names (``NAME`` or ``NAME:ARG``), or None for an LLM."""
+    name, _, arg = labeller.partition(":")
+    return (LABELLERS.get(name), arg) if name in LABELLERS else None
 
 
 def is_llm(labeller: str) -> bool:
-    return labeller != "scripted" and not labeller.startswith(REPLAY_PREFIX)
+    return labeller_entry(labeller) is None
 
 
 def make_labeller(spec: TaskSpec, spent_usd: float = 0.0) -> Labeller:
     """The configured labeller. ``spent_usd`` carries the budget already used by a resumed run."""
-    name = spec.llm.labeller
-    if name == "scripted":
-        from lapp_cli.labels.scripted import ScriptedLabeller
-
-        return ScriptedLabeller(spec)
-    if name.startswith(REPLAY_PREFIX):
-        from lapp_cli.labels.replay import ReplayLabeller
-        from lapp_cli.spec.loader import find_file
-
-        target = name[len(REPLAY_PREFIX):]
-        source = getattr(spec, "_source", None)
-        found = find_file(target, Path(source)) if source else None
-        return ReplayLabeller(found or target)
+    found = labeller_entry(spec.llm.labeller)
+    if found is not None:
+        entry, arg = found
+        return entry.fn(spec, arg)
     from lapp_cli.labels.llm import LitellmLabeller
     from lapp_cli.spec.loader import check_sendable
 
@@ -46,5 +72,5 @@ def make_labeller(spec: TaskSpec, spent_usd: float = 0.0) -> Labeller:
     return LitellmLabeller(spec, spent_usd=spent_usd)
 
 
-__all__ = ["LABEL_TO_Y", "LabelBatch", "LabelContext", "LabelCounts", "Labeller", "LabellerError", "ReplyError",
-           "is_llm", "majority", "make_labeller", "parse_reply", "to_y"]
+__all__ = ["LABELLERS", "LABEL_TO_Y", "LabelBatch", "LabelContext", "LabelCounts", "Labeller", "LabellerError",
+           "ReplyError", "is_llm", "labeller_entry", "majority", "make_labeller", "parse_reply", "to_y"]

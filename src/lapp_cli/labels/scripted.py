@@ -33,7 +33,7 @@ from lapp_cli.spec.models import TaskSpec, TeacherSpec
 class ScriptedTeacher:
     def __init__(self, teacher: TeacherSpec, dt: float, seed: int = 0) -> None:
         if not teacher.criteria:
-            raise ValueError("the scripted teacher needs [[teacher.criteria]] in the task file")
+            raise ValueError("the scripted teacher needs [teacher.criteria.NAME] tables in the task file")
         self.teacher, self.dt = teacher, dt
         self.rng = np.random.default_rng(seed)
 

@@ -1,4 +1,5 @@
-"""Task specs: pydantic models of the task TOML, ``extends`` merging, ``--set`` overrides, errors.
+"""Task specs: pydantic models of the task TOML, ``extends`` merging, ``--set`` overrides, errors, and the
+schema (every key with its type, default and description: ``lapp tasks schema``).
 
 Names load lazily so that ``lapp --help`` (which only needs ``SpecError``) never builds the models.
 """
@@ -11,7 +12,7 @@ from typing import Any
 from lapp_cli.spec.errors import SpecError
 
 _EXPORTS = {"TaskSpec": "models", "dumps_toml": "loader", "find_file": "loader", "load_task": "loader",
-            "resolved_dict": "loader"}
+            "resolved_dict": "loader", "schema_rows": "models"}
 
 __all__ = ["SpecError", *sorted(_EXPORTS)]
 

@@ -2,6 +2,8 @@
 
 Every problem found in one pass is reported (``SpecError.many``), each against the file that holds the key:
 the merged table remembers which layer (grandparent, parent, child, ``--set``) provided each key.
+Named tables (``models.NAMED_TABLES``) merge entry by entry like any table; ``table_problems`` checks their
+``order``/``enabled`` keys and turns the old list syntax into a one-line migration hint per file and section.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pydantic import BaseModel, ValidationError
 
 from lapp_cli.registry import close_match
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.spec.models import LlmSpec, TaskSpec
+from lapp_cli.spec.models import EXAMPLES, NAMED_TABLES, TABLE_KEYS, LlmSpec, TaskSpec, table_entries
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -309,6 +311,106 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], problems: list[S
     return data, layer
 
 
+# --- named tables ---------------------------------------------------------------------------------------
+
+def _at(table: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        if not isinstance(table, dict):
+            return None
+        table = table.get(part)
+    return table
+
+
+def _pop(table: dict[str, Any], dotted: str) -> None:
+    *parents, last = dotted.split(".")
+    for part in parents:
+        table = table.get(part)  # type: ignore[assignment]
+        if not isinstance(table, dict):
+            return
+    table.pop(last, None)
+
+
+def table_problems(layers: Layers, data: dict[str, Any]) -> list[SpecError]:
+    """The named-table sections (``NAMED_TABLES``): the old list syntax (one line per file and section, with
+    the new syntax), entries without a table, an ``order`` or with a repeated one.  A section in the old
+    syntax is taken out of ``data`` (the model's default stands in) so that it is reported once."""
+    problems: list[SpecError] = []
+    for section in NAMED_TABLES:
+        bad_layer = False
+        for name, layer in layers.files:
+            value = _at(layer, section)
+            if value is None or isinstance(value, dict):
+                continue
+            bad_layer = True
+            old = "a list is the old syntax; " if isinstance(value, list) else "expected tables; "
+            problems.append(SpecError(name, section, f"{old}write [{section}.NAME] tables, "
+                                      f"e.g. {EXAMPLES[section]}"))
+        if bad_layer and not isinstance(_at(data, section), dict):
+            _pop(data, section)
+            continue
+        table = _at(data, section)
+        if not isinstance(table, dict):
+            continue
+        orders: dict[int, str] = {}
+        for entry_name, entry in list(table.items()):
+            loc = (*section.split("."), entry_name)
+            where = layers.origin(loc, data)
+            key = _dotted(loc)
+            if not isinstance(entry, dict):
+                problems.append(SpecError(where, key, f"expected a table, e.g. {EXAMPLES[section]}"))
+                del table[entry_name]  # reported once
+                continue
+            enabled = entry.get("enabled", True)
+            if not isinstance(enabled, bool):
+                problems.append(SpecError(layers.origin((*loc, "enabled"), data), f"{key}.enabled",
+                                          f"expected true or false{shown_value(loc, enabled)}"))
+                continue
+            if not enabled:
+                continue
+            weight = entry.get("weight")
+            if section == "teacher.criteria" and isinstance(weight, (int, float)) and weight == 0:
+                continue  # weight 0 drops the criterion: its order is free
+            if "name" in entry:
+                problems.append(SpecError(layers.origin((*loc, "name"), data), f"{key}.name",
+                                          f"unknown key: the table key ({entry_name!r}) is the "
+                                          f"{NAMED_TABLES[section]}; remove it"))
+            if section == "state.predictor":
+                for extra in sorted(set(entry) - set(TABLE_KEYS)):
+                    problems.append(SpecError(layers.origin((*loc, extra), data), f"{key}.{extra}",
+                                              f"unknown key{close_match(str(extra), TABLE_KEYS)}; a predictor "
+                                              "entry takes only order and enabled (components: "
+                                              "state.predictor_components)"))
+            order = entry.get("order")
+            if "order" not in entry:
+                problems.append(SpecError(where, f"{key}.order", "required key is missing: every entry gives "
+                                          "an order (entries are listed by it)"))
+            elif not isinstance(order, int) or isinstance(order, bool):
+                problems.append(SpecError(layers.origin((*loc, "order"), data), f"{key}.order",
+                                          f"expected an integer{shown_value(loc, order)}"))
+            elif order in orders:
+                problems.append(SpecError(layers.origin((*loc, "order"), data), f"{key}.order",
+                                          f"order {order} is also that of {orders[order]!r}; orders must be "
+                                          "unique in the section"))
+            else:
+                orders[order] = entry_name
+    return problems
+
+
+def _named_loc(loc: Loc, data: dict[str, Any]) -> Loc:
+    """A pydantic location in a named-table section, ``teacher.criteria[1].weight``, with the index replaced
+    by the entry's name (``teacher.criteria.height.weight``) when the data gave tables."""
+    for section in NAMED_TABLES:
+        path = tuple(section.split("."))
+        n = len(path)
+        if loc[:n] == path and len(loc) > n and isinstance(loc[n], int):
+            table = _at(data, section)
+            if isinstance(table, dict):
+                names = [name for name, _ in table_entries(table)]
+                if loc[n] < len(names):
+                    return (*path, names[loc[n]], *loc[n + 1:])
+    return loc
+
+
 # --- error messages -------------------------------------------------------------------------------------
 
 def _dotted(loc: Loc) -> str:
@@ -332,9 +434,11 @@ def _loc(dotted: str) -> Loc:
 def _model_at(loc: Loc) -> type[BaseModel] | None:
     """The pydantic model that owns the key at ``loc`` (to suggest a close field name)."""
     model: Any = TaskSpec
-    for part in loc[:-1]:
+    for i, part in enumerate(loc[:-1]):
         if isinstance(part, int) or model is None:
             continue
+        if i and ".".join(str(p) for p in loc[:i]) in NAMED_TABLES:
+            continue  # the entry's name
         field_info = model.model_fields.get(part)
         if field_info is None:
             return None
@@ -348,16 +452,20 @@ def _model_at(loc: Loc) -> type[BaseModel] | None:
     return model
 
 
-def _format_validation(exc: ValidationError, where: Callable[[Loc], str]) -> SpecError:
+def _format_validation(exc: ValidationError, where: Callable[[Loc], str], data: dict[str, Any] | None = None
+                       ) -> SpecError:
     """Every pydantic error as one problem: file (the layer holding the key), dotted key, message."""
     problems: list[SpecError] = []
     seen: set[tuple[str, str]] = set()
     for err in exc.errors():
-        loc = tuple(err["loc"])
+        loc = _named_loc(tuple(err["loc"]), data) if data is not None else tuple(err["loc"])
         key = _dotted(loc)
         if err["type"] == "extra_forbidden":
             model = _model_at(loc)
-            hint = close_match(str(loc[-1]), model.model_fields) if model else ""
+            fields = list(model.model_fields) if model else []
+            if len(loc) > 3 and ".".join(map(str, loc[:-2])) in NAMED_TABLES:
+                fields += list(TABLE_KEYS)
+            hint = close_match(str(loc[-1]), fields) if fields else ""
             if is_secret_key(str(loc[-1])):
                 hint += "; never put a key in a task file: name its environment variable in llm.api_key_env"
             message = f"unknown key{hint}"
@@ -389,14 +497,17 @@ def _exists(path: Path) -> bool:
 
 
 def find_file(name: str, spec_file: Path) -> Path | None:
-    """Resolve a path named in a task file: next to it, one folder up (the project root), or the cwd."""
+    """Resolve a path named in a task file: next to it, one folder up (the project root), the cwd, or the
+    folder of the shipped tasks and prompts (so a task of your own may name ``prompts/plane.md``)."""
+    from lapp_cli.tasks import shipped_dir
+
     try:
         candidate = Path(name).expanduser()
     except RuntimeError:  # ~user that does not exist
         return None
     if candidate.is_absolute():
         return candidate if _exists(candidate) else None
-    for base in (spec_file.parent, spec_file.parent.parent, Path.cwd()):
+    for base in (spec_file.parent, spec_file.parent.parent, Path.cwd(), shipped_dir()):
         if _exists(base / candidate):
             return (base / candidate).resolve()
     return None
@@ -440,10 +551,15 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
     template's placeholders, the LLM provider.  Every problem is collected; raises ``SpecError.many``."""
     from lapp_cli.metrics import METRICS
     from lapp_cli.rewards import REWARD_TERMS
+    from lapp_cli.segments import PAIR_SELECTORS
     from lapp_cli.state import STATE_VARIABLES
 
     problems: list[tuple[Loc, str]] = []
     extra: list[SpecError] = []  # problems of other files (the template), already complete
+    sampling = spec.preference.sampling
+    if sampling not in PAIR_SELECTORS:
+        problems.append((("preference", "sampling"), f"unknown pair selector {sampling!r}"
+                         f"{close_match(sampling, PAIR_SELECTORS)}; installed: {', '.join(PAIR_SELECTORS)}"))
     backends = known_backends()
     if spec.sim.backend not in backends:
         problems.append((("sim", "backend"), f"unknown backend {spec.sim.backend!r}"
@@ -463,11 +579,11 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
             REWARD_TERMS.get(name).resolve_params(term.params)
         except ValueError as exc:
             problems.append((("reward", name), str(exc)))
-    state_lists: list[tuple[Loc, str]] = [(("observation", "policy", i, "name"), t.name)
-                                          for i, t in enumerate(spec.observation.policy)]
-    state_lists += [(("observation", "critic", i, "name"), t.name) for i, t in enumerate(spec.observation.critic or [])]
-    state_lists += [(("state", "llm", i, "name"), v.name) for i, v in enumerate(spec.state.llm)]
-    state_lists += [(("state", "predictor", i), n) for i, n in enumerate(spec.state.predictor)]
+    state_lists: list[tuple[Loc, str]] = [(("observation", "policy", t.name), t.name)
+                                          for t in spec.observation.policy]
+    state_lists += [(("observation", "critic", t.name), t.name) for t in spec.observation.critic or []]
+    state_lists += [(("state", "llm", v.name), v.name) for v in spec.state.llm]
+    state_lists += [(("state", "predictor", n), n) for n in spec.state.predictor]
     state_lists += [(("state", "predictor_components", n), n) for n in spec.state.predictor_components]
     for loc, name in state_lists:
         if name not in STATE_VARIABLES:
@@ -480,18 +596,22 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
         if bad:
             problems.append((("state", "predictor_components", name), f"component {bad[0]} out of range "
                              f"0..{size - 1}"))
-    for i, crit in enumerate(spec.teacher.criteria):
-        for key, metric, params in (("metric", crit.metric, crit.params), ("gate", crit.gate, crit.gate_params)):
-            if metric is None:
-                continue
-            loc = ("teacher", "criteria", i, key)
-            if metric not in METRICS:
-                problems.append((loc, f"unknown metric {metric!r}{close_match(metric, METRICS)}"))
-                continue
-            try:
-                METRICS.get(metric).resolve_params(params)
-            except ValueError as exc:
-                problems.append((loc, str(exc)))
+    metric_uses = [(("teacher", "criteria", crit.name, key), metric, params) for crit in spec.teacher.criteria
+                   for key, metric, params in (("metric", crit.metric, crit.params),
+                                               ("gate", crit.gate, crit.gate_params))]
+    if spec.eval.success is not None:
+        metric_uses += [(("eval", "success", "conditions", name, "metric"), cond.metric or name, cond.params)
+                        for name, cond in spec.eval.success.conditions.items() if cond.enabled]
+    for loc, metric, params in metric_uses:
+        if metric is None:
+            continue
+        if metric not in METRICS:
+            problems.append((loc, f"unknown metric {metric!r}{close_match(metric, METRICS)}"))
+            continue
+        try:
+            METRICS.get(metric).resolve_params(params)
+        except ValueError as exc:
+            problems.append((loc, str(exc)))
     template = find_file(spec.prompt.template, Path(file))
     if template is None:
         problems.append((("prompt", "template"), f"template file {spec.prompt.template!r} not found"))
@@ -518,8 +638,14 @@ def _template_problems(path: Path, spec: TaskSpec) -> list[SpecError]:
             for line, message in template_problems(text, [v.name for v in spec.state.llm])]
 
 
-def load_task(path: str | Path, overrides: list[str] | None = None) -> TaskSpec:
-    """Parse, merge ``extends``, apply ``--set`` overrides, validate. Raises ``SpecError`` (all problems)."""
+TRUST_PLUGINS_ENV = "LAPP_TRUST_PLUGINS"
+
+
+def load_task(path: str | Path, overrides: list[str] | None = None, *, from_run: bool = False) -> TaskSpec:
+    """Parse, merge ``extends``, apply ``--set`` overrides, validate. Raises ``SpecError`` (all problems).
+
+    ``from_run``: ``path`` is a run folder's ``spec.toml``.  Run folders are shared and untrusted, so the
+    Python plug-ins such a spec names are imported only when the user says so (``LAPP_TRUST_PLUGINS=1``)."""
     path = Path(path)
     problems: list[SpecError] = []  # bad --set items, reported with whatever else is wrong
     try:
@@ -527,13 +653,19 @@ def load_task(path: str | Path, overrides: list[str] | None = None) -> TaskSpec:
         data, layer = apply_overrides(layers.merged(), overrides or [], problems)
         if layer:
             layers.files.append((OVERRIDES, layer))
+        problems += table_problems(layers, data)
         try:
             spec = TaskSpec.model_validate(data)
         except ValidationError as exc:
-            raise SpecError.many([*problems, _format_validation(exc, lambda loc: layers.origin(loc, data))]
+            raise SpecError.many([*problems, _format_validation(exc, lambda loc: layers.origin(loc, data), data)]
                                  ) from None
     except RecursionError:  # a table nested thousands deep
         raise SpecError(path, None, "nested too deeply") from None
+    if spec.task.plugins:  # before the names are checked: plug-ins add reward terms, metrics, ...
+        plugin_problems: list[SpecError] = []
+        _load_plugins(spec, path, from_run, plugin_problems)
+        if plugin_problems:  # the names they would have defined cannot be checked: say only what failed
+            raise SpecError.many([*problems, *plugin_problems])
     try:
         check_names(spec, path, lambda loc: layers.origin(loc, data))
     except SpecError as exc:
@@ -544,11 +676,36 @@ def load_task(path: str | Path, overrides: list[str] | None = None) -> TaskSpec:
     return spec
 
 
+def _load_plugins(spec: TaskSpec, path: Path, from_run: bool, problems: list[SpecError]) -> None:
+    import os
+
+    from lapp_cli.plugins import load_task_plugins
+
+    if from_run and os.environ.get(TRUST_PLUGINS_ENV) != "1":
+        problems.append(SpecError(path, "task.plugins", f"this run's spec imports Python plug-ins "
+                                  f"({', '.join(spec.task.plugins)}); lapp runs no code named by a run folder "
+                                  f"unless you trust it: check the files, then set {TRUST_PLUGINS_ENV}=1"))
+        return
+    try:  # absolute paths, so a run's saved spec finds them from anywhere (eval, resume)
+        spec.task.plugins = [str(p) for p in load_task_plugins(spec.task.plugins, path)]
+    except SpecError as exc:
+        problems.append(exc)
+
+
 def resolved_dict(spec: TaskSpec) -> dict[str, Any]:
     """The fully resolved spec as plain data, secrets redacted, ``None`` values dropped (TOML has no null)."""
     data = redact(spec.model_dump(mode="json"))
     data["task"].pop("extends", None)  # already merged in: the resolved file stands alone
     data["task"].pop("replace", None)
+    for section in NAMED_TABLES:  # ordered lists -> named tables, numbered 10, 20, ... in list order
+        *parents, last = section.split(".")
+        table = data
+        for part in parents:
+            table = table[part]
+        entries = table.get(last)
+        if isinstance(entries, list):
+            table[last] = {(e if isinstance(e, str) else e.pop("name")): {
+                **({} if isinstance(e, str) else e), "order": 10 * (i + 1)} for i, e in enumerate(entries)}
     return _drop_none(data)
 
 

@@ -1,15 +1,84 @@
 """Pydantic models of a task TOML.  Defaults are the paper's (see docs/method.md in the shared notes).
 
 Every model forbids unknown keys, so a misspelt key is an error that names the key (and a close match).
+Every field has a description (``lapp tasks schema`` prints them with types and defaults).
+
+List-shaped sections (criteria, LLM/predictor state, observation terms) are named tables in TOML, so that a
+file extending another changes one entry; in memory they are the ordered lists the consumers iterate.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 Range = tuple[float, float]
+
+# --- named tables ---------------------------------------------------------------------------------------
+# List-shaped sections are written as tables keyed by name, so that a file extending another changes,
+# adds or drops one entry:  [teacher.criteria.upright] weight = 2.0, order = 10.  In Python (and in memory)
+# they are ordered lists; TOML tables become lists here (sorted by ``order``) and lists become tables
+# again in ``loader.resolved_dict``.  The loader checks the table keys below (with the file holding each).
+
+NAMED_TABLES: dict[str, str] = {  # dotted section -> what the table key names
+    "teacher.criteria": "criterion",
+    "state.llm": "state variable",
+    "state.predictor": "state variable",
+    "observation.policy": "state variable",
+    "observation.critic": "state variable",
+}
+TABLE_KEYS: dict[str, str] = {  # keys every named-table entry takes besides its own fields
+    "order": "position in the list: entries are listed by ascending order, which must be unique in the "
+             "section (integer; required)",
+    "enabled": "false drops the entry, e.g. one that an extended file gives (default true)",
+}
+EXAMPLES: dict[str, str] = {  # for the migration message from the old list syntax
+    "teacher.criteria": '[teacher.criteria.upright] metric = "upright", weight = 2.0, order = 10',
+    "state.llm": "[state.llm] base_lin_vel = { decimals = 2, order = 20 }",
+    "state.predictor": "[state.predictor] base_lin_vel = { order = 20 }",
+    "observation.policy": "[observation.policy] base_ang_vel = { scale = 0.25, noise = 0.2, order = 20 }",
+    "observation.critic": "[observation.critic] base_lin_vel = { scale = 2.0, order = 10 }",
+}
+
+
+def _is_order(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def table_entries(table: dict[str, Any]) -> list[tuple[str, Any]]:
+    """``(name, entry)`` of a named-table section in list order: disabled entries left out, the rest by
+    ``order`` (an entry without a valid order last, by name; the loader reports it)."""
+    kept = [(name, entry) for name, entry in table.items()
+            if not (isinstance(entry, dict) and entry.get("enabled", True) is False)]
+
+    def key(item: tuple[str, Any]) -> tuple[int, int, str]:
+        order = item[1].get("order") if isinstance(item[1], dict) else None
+        return (0, order, item[0]) if _is_order(order) else (1, 0, item[0])
+
+    return sorted(kept, key=key)
+
+
+def _from_tables(value: Any) -> Any:
+    """Named tables -> the list of entries (each with its ``name``); a list passes through."""
+    if not isinstance(value, dict):
+        return value
+    return [{**{k: v for k, v in entry.items() if k not in TABLE_KEYS}, "name": name}
+            if isinstance(entry, dict) else entry for name, entry in table_entries(value)]
+
+
+def _names_from_tables(value: Any) -> Any:
+    """``[state.predictor] name = { order = N }`` -> the list of names; a list passes through."""
+    return [name for name, _ in table_entries(value)] if isinstance(value, dict) else value
+
+
+def _unique_names(entries: list[Any]) -> list[Any]:
+    names = [e if isinstance(e, str) else e.name for e in entries]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"more than one entry named {twice[0]!r}")
+    return entries
+
 
 
 class Strict(BaseModel):
@@ -23,37 +92,40 @@ def _ordered(value: Range) -> Range:
 
 
 class TaskInfo(Strict):
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
-    description: str = ""
-    extends: str | None = None  # resolved by the loader; kept for the record
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$", description="task name (runs/<name>/...)")
+    description: str = Field("", description="one line shown by `lapp tasks list`")
+    extends: str | None = Field(None, description="task file (next to this one) that this file changes; "
+                                "tables merge key by key, this file wins")
     replace: list[str] = Field(
         default_factory=list,
         description="dotted keys this file replaces instead of merging into the extended file (e.g. 'reward')")
+    plugins: list[str] = Field(default_factory=list, description="Python files (next to this task file) that "
+                               "register reward terms, metrics, labellers or pair selectors for this task")
 
 
 class SolverSpec(Strict):
-    cone: Literal["pyramidal", "elliptic"] = "pyramidal"
+    cone: Literal["pyramidal", "elliptic"] = Field("pyramidal", description="MuJoCo friction cone")
     impratio: float = Field(10.0, ge=1.0, description="friction-to-normal impedance ratio; 10 keeps a "
                             "loaded foot from creeping (1 lets it slide ~3 cm/s at 0.9 mu N) at no extra cost")
-    iterations: int = Field(4, ge=1, le=1000)
-    ls_iterations: int = Field(8, ge=1, le=1000)
+    iterations: int = Field(4, ge=1, le=1000, description="solver iterations per physics step")
+    ls_iterations: int = Field(8, ge=1, le=1000, description="line-search iterations per solver iteration")
     nthread: int = Field(0, ge=0, description="0 = one thread per available core")
 
 
 class ControlSpec(Strict):
-    action_scale: float = Field(0.25, gt=0)
-    kp: float = Field(20.0, ge=0)
-    kd: float = Field(0.5, ge=0)
-    clip_actions: float = Field(100.0, gt=0)
+    action_scale: float = Field(0.25, gt=0, description="joint target = default + action_scale * action, rad")
+    kp: float = Field(20.0, ge=0, description="PD stiffness, N m/rad")
+    kd: float = Field(0.5, ge=0, description="PD damping, N m s/rad")
+    clip_actions: float = Field(100.0, gt=0, description="actions are clipped to [-clip, clip]")
     soft_joint_limit: float = Field(0.9, gt=0, le=1, description="share of each joint range, about its "
                                     "middle, inside which joint_limit_violation is 0")
 
 
 class TerrainSpec(Strict):
-    type: Literal["plane", "stairs", "obstacles", "slope", "wave"] = "plane"
+    type: Literal["plane", "stairs", "obstacles", "slope", "wave"] = Field("plane", description="terrain kind")
     tile_size: float = Field(8.0, gt=0, description="side of one square terrain tile, m")
-    rows: int = Field(4, ge=1, le=64)
-    cols: int = Field(4, ge=1, le=64)
+    rows: int = Field(4, ge=1, le=64, description="terrain tiles along x")
+    cols: int = Field(4, ge=1, le=64, description="terrain tiles along y")
     difficulty: float = Field(0.5, ge=0, le=1, description="0 = easiest, 1 = hardest; scales the parameters")
     step_height: float = Field(0.1, ge=0, le=0.5, description="stairs: riser height at difficulty 1, m")
     step_width: float = Field(0.31, gt=0, le=2.0, description="stairs: tread depth, m")
@@ -63,52 +135,53 @@ class TerrainSpec(Strict):
     num_obstacles: int = Field(20, ge=0, le=500, description="obstacles per tile")
     amplitude: float = Field(0.1, ge=0, le=1.0, description="wave: height amplitude at difficulty 1, m")
     wavelength: float = Field(2.0, gt=0, description="wave: wavelength, m")
-    friction: float = Field(1.0, ge=0)
-    restitution: float = Field(0.0, ge=0, le=1)
+    friction: float = Field(1.0, ge=0, description="ground friction coefficient")
+    restitution: float = Field(0.0, ge=0, le=1, description="ground restitution (bounciness)")
 
     _check_size = field_validator("obstacle_size")(_ordered)
 
 
 class RandomizationSpec(Strict):
     friction: Range | None = Field(None, description="range of ground/foot friction; None = off")
-    restitution: Range | None = None
-    added_mass: Range | None = Field(None, description="kg added to the base")
-    mass_scale: Range | None = Field(None, description="scale of every body's mass")
-    push_interval_s: float | None = Field(None, gt=0)
+    restitution: Range | None = Field(None, description="range of ground restitution; None = off")
+    added_mass: Range | None = Field(None, description="kg added to the base; None = off")
+    mass_scale: Range | None = Field(None, description="scale of every body's mass; None = off")
+    push_interval_s: float | None = Field(None, gt=0, description="seconds between random pushes; None = off")
     push_vel: float = Field(1.0, ge=0, description="max horizontal velocity kick, m/s")
     air_start_fraction: float = Field(0.0, ge=0, le=1, description="share of episodes that start in the air")
-    air_start_height: Range = (0.5, 1.0)
-    air_start_pitch: Range = (-0.5, 0.5)
+    air_start_height: Range = Field((0.5, 1.0), description="base height of an air start, m")
+    air_start_pitch: Range = Field((-0.5, 0.5), description="base pitch of an air start, rad")
 
     _check = field_validator("friction", "restitution", "added_mass", "mass_scale", "air_start_height",
                              "air_start_pitch")(lambda v: v if v is None else _ordered(v))
 
 
 class CommandSpec(Strict):
-    lin_vel_x: Range = (0.0, 2.2)
-    lin_vel_y: Range = (0.0, 0.0)
-    ang_vel_yaw: Range = (0.0, 0.0)
-    resample_s: float = Field(10.0, gt=0)
-    enabled: bool = True
+    lin_vel_x: Range = Field((0.0, 2.2), description="forward velocity command range, m/s")
+    lin_vel_y: Range = Field((0.0, 0.0), description="sideways velocity command range, m/s")
+    ang_vel_yaw: Range = Field((0.0, 0.0), description="yaw rate command range, rad/s")
+    resample_s: float = Field(10.0, gt=0, description="seconds between command resamples")
+    enabled: bool = Field(True, description="false = no velocity command (commands are zero)")
 
     _check = field_validator("lin_vel_x", "lin_vel_y", "ang_vel_yaw")(_ordered)
 
 
 class TerminationSpec(Strict):
-    base_contact: bool = True
+    base_contact: bool = Field(True, description="end the episode when the base touches the ground")
     max_roll: float | None = Field(None, gt=0, description="rad; None = no limit")
     max_pitch: float | None = Field(None, gt=0, description="rad; None = no limit")
     min_base_height: float | None = Field(None, description="m above terrain; None = no limit")
 
 
 class InitSpec(Strict):
-    base_height: float = Field(0.42, gt=0)
+    base_height: float = Field(0.42, gt=0, description="base height at reset, m")
     joint_pos_scale: Range = Field((0.5, 1.5), description="reset joints to default x U(range), clipped "
                                    "to the joint limits")
     base_vel: float = Field(0.5, ge=0, description="reset base linear and angular velocity U(-v, v) each")
     default_joint_pos: dict[str, float] = Field(
         default_factory=lambda: {"hip_left": 0.1, "hip_right": -0.1, "thigh_front": 0.8,
-                                 "thigh_rear": 1.0, "calf": -1.5})
+                                 "thigh_rear": 1.0, "calf": -1.5},
+        description="default joint angle per joint group, rad")
 
     _check_scale = field_validator("joint_pos_scale")(_ordered)
 
@@ -126,20 +199,20 @@ class InitSpec(Strict):
 
 
 class SimSpec(Strict):
-    backend: str = "mujoco"
-    robot: str = "go2"
-    num_envs: int = Field(512, ge=1, le=65536)
+    backend: str = Field("mujoco", description="simulator: mujoco, pybullet or an installed lapp.simulators one")
+    robot: str = Field("go2", description="robot description")
+    num_envs: int = Field(512, ge=1, le=65536, description="parallel environments")
     dt: float = Field(0.005, gt=0, le=0.05, description="physics time step, s")
     decimation: int = Field(4, ge=1, le=100, description="physics steps per policy step")
-    episode_length_s: float = Field(20.0, gt=0)
-    seed: int = 0
-    solver: SolverSpec = Field(default_factory=SolverSpec)
-    control: ControlSpec = Field(default_factory=ControlSpec)
-    terrain: TerrainSpec = Field(default_factory=TerrainSpec)
-    randomization: RandomizationSpec = Field(default_factory=RandomizationSpec)
-    commands: CommandSpec = Field(default_factory=CommandSpec)
-    termination: TerminationSpec = Field(default_factory=TerminationSpec)
-    init: InitSpec = Field(default_factory=InitSpec)
+    episode_length_s: float = Field(20.0, gt=0, description="episode time limit, s")
+    seed: int = Field(0, description="seed of the simulator, PPO and the teacher")
+    solver: SolverSpec = Field(default_factory=SolverSpec, description="physics solver")
+    control: ControlSpec = Field(default_factory=ControlSpec, description="PD joint control")
+    terrain: TerrainSpec = Field(default_factory=TerrainSpec, description="terrain")
+    randomization: RandomizationSpec = Field(default_factory=RandomizationSpec, description="domain randomisation")
+    commands: CommandSpec = Field(default_factory=CommandSpec, description="velocity command")
+    termination: TerminationSpec = Field(default_factory=TerminationSpec, description="episode terminations")
+    init: InitSpec = Field(default_factory=InitSpec, description="reset state")
 
     @property
     def policy_dt(self) -> float:
@@ -147,9 +220,12 @@ class SimSpec(Strict):
 
 
 class ObsTerm(Strict):
-    name: str
-    scale: float = 1.0
+    name: str = Field(description="state variable (the table key)")
+    scale: float = Field(1.0, description="the term enters the observation multiplied by this")
     noise: float = Field(0.0, ge=0, description="half-width of uniform noise added before scaling")
+
+
+ObsTerms = Annotated[list[ObsTerm], BeforeValidator(_from_tables), AfterValidator(_unique_names)]
 
 
 def _default_obs() -> list[ObsTerm]:
@@ -160,15 +236,18 @@ def _default_obs() -> list[ObsTerm]:
 
 
 class ObservationSpec(Strict):
-    policy: list[ObsTerm] = Field(default_factory=_default_obs)
-    critic: list[ObsTerm] | None = Field(None, description="None = same as the policy (no privileged obs)")
+    policy: ObsTerms = Field(default_factory=_default_obs, description="policy observation terms: "
+                             "[observation.policy.NAME] tables, concatenated by order")
+    critic: ObsTerms | None = Field(None, description="critic observation terms, as policy; "
+                                    "None = same as the policy (no privileged obs)")
 
 
 class RewardTermSpec(BaseModel):
     """``name = {weight = w, param = value, ...}``; the parameters are checked against the term registry."""
 
     model_config = ConfigDict(extra="allow")
-    weight: float
+    weight: float = Field(description="r_E += weight * term, per policy step; other keys are the term's "
+                          "parameters")
 
     @property
     def params(self) -> dict[str, Any]:
@@ -176,9 +255,13 @@ class RewardTermSpec(BaseModel):
 
 
 class LlmVar(Strict):
-    name: str
-    decimals: int = Field(2, ge=0, le=6)
+    name: str = Field(description="state variable (the table key)")
+    decimals: int = Field(2, ge=0, le=6, description="decimals shown to the LLM")
     label: str | None = Field(None, description="name shown to the LLM; default = the state name")
+
+
+LlmVars = Annotated[list[LlmVar], BeforeValidator(_from_tables), AfterValidator(_unique_names)]
+Names = Annotated[list[str], BeforeValidator(_names_from_tables), AfterValidator(_unique_names)]
 
 
 def _default_llm_vars() -> list[LlmVar]:
@@ -188,49 +271,58 @@ def _default_llm_vars() -> list[LlmVar]:
 
 
 class StateSpec(Strict):
-    llm: list[LlmVar] = Field(default_factory=_default_llm_vars)
-    predictor: list[str] = Field(default_factory=lambda: ["command", "base_lin_vel", "base_ang_vel",
-                                                          "base_height", "base_rpy", "feet_contacts"])
+    llm: LlmVars = Field(default_factory=_default_llm_vars, description="state the LLM sees, per segment "
+                         "step: [state.llm.NAME] tables, listed by order")
+    predictor: Names = Field(default_factory=lambda: ["command", "base_lin_vel", "base_ang_vel",
+                                                      "base_height", "base_rpy", "feet_contacts"],
+                             description="state the reward predictor sees: [state.predictor.NAME] tables "
+                             "(only order and enabled), listed by order")
     predictor_components: dict[str, list[int]] = Field(
         default_factory=lambda: {"command": [0]},
-        description="optional subset of components per predictor variable (e.g. command x only)")
-    predictor_include_obs: bool = False
-    predictor_include_action: bool = False
+        description="optional subset of components per predictor variable (e.g. command x only); "
+        "ignored for a variable the predictor does not see")
+    predictor_include_obs: bool = Field(False, description="the predictor also sees the policy observation")
+    predictor_include_action: bool = Field(False, description="the predictor also sees the action")
 
 
 class PromptSpec(Strict):
-    template: str = "prompts/plane.md"
-    segment_length: int = Field(24, ge=2, le=1000)
-    pairs_per_prompt: int = Field(5, ge=1, le=50)
-    serialization: Literal["compact", "verbose"] = "compact"
+    template: str = Field("prompts/plane.md", description="prompt template (Markdown), next to the task, "
+                          "one folder up, or in the cwd")
+    segment_length: int = Field(24, ge=2, le=1000, description="policy steps per segment")
+    pairs_per_prompt: int = Field(5, ge=1, le=50, description="segment pairs in one prompt")
+    serialization: Literal["compact", "verbose"] = Field("compact", description="how segments are written")
     pool_size: int = Field(20000, ge=2, description="full_process: segments kept in the reservoir of all seen")
 
 
 class LlmSpec(Strict):
     labeller: str = Field("scripted", description="'scripted', 'replay:<labels file>', or a litellm model")
-    api_base: str | None = None
+    api_base: str | None = Field(None, description="server URL (OpenAI-compatible or provider's)")
     api_key_env: str | None = Field(None, description="NAME of the environment variable holding the key")
     extra: dict[str, Any] = Field(default_factory=dict, description="extra provider parameters")
-    samples: int = Field(15, ge=1, le=128)
+    samples: int = Field(15, ge=1, le=128, description="answers sampled per prompt (majority vote)")
     use_n: bool | None = Field(None, description="ask for n samples in one call; None = by provider")
-    temperature: float = Field(1.0, ge=0, le=2)
-    max_tokens: int = Field(64, ge=1)
-    concurrency: int = Field(8, ge=1, le=256)
-    timeout_s: float = Field(60.0, gt=0)
-    retries: int = Field(5, ge=0, le=50)
+    temperature: float = Field(1.0, ge=0, le=2, description="sampling temperature")
+    max_tokens: int = Field(64, ge=1, description="longest answer, tokens")
+    concurrency: int = Field(8, ge=1, le=256, description="requests in flight at once")
+    timeout_s: float = Field(60.0, gt=0, description="per-request timeout, s")
+    retries: int = Field(5, ge=0, le=50, description="retries of a failed request")
     backoff_initial_s: float = Field(1.0, gt=0, description="first retry wait (exponential, with jitter)")
     backoff_max_s: float = Field(60.0, gt=0, description="longest wait between retries, Retry-After included")
-    max_cost_usd: float = Field(5.0, ge=0)
-    on_budget: Literal["continue", "stop"] = "continue"
+    max_cost_usd: float = Field(5.0, ge=0, description="LLM spending budget of a run, USD")
+    on_budget: Literal["continue", "stop"] = Field("continue", description="when the budget is spent: "
+                                                    "train on without labels, or checkpoint and stop")
     on_failure: Literal["continue", "stop"] = Field(
         "continue", description="after max_failed_rounds labelling rounds in a row without one usable label: "
         "'continue' trains on with the current predictor (and warns), 'stop' checkpoints and exits")
     max_failed_rounds: int = Field(3, ge=1, description="consecutive failed labelling rounds before the run "
                                    "warns (on_failure = 'continue') or stops (on_failure = 'stop')")
-    price_input_per_mtok: float | None = Field(None, ge=0)
-    price_output_per_mtok: float | None = Field(None, ge=0)
-    cache: str = "~/.cache/lapp/llm"
-    scripted_agreement: bool = True
+    price_input_per_mtok: float | None = Field(None, ge=0, description="USD per million input tokens; "
+                                               "None = litellm's price list")
+    price_output_per_mtok: float | None = Field(None, ge=0, description="USD per million output tokens; "
+                                                "None = litellm's price list")
+    cache: str = Field("~/.cache/lapp/llm", description="folder of cached LLM answers")
+    scripted_agreement: bool = Field(True, description="log how often the LLM agrees with the scripted "
+                                     "teacher (needs [teacher.criteria])")
 
     @field_validator("api_key_env")
     @classmethod
@@ -244,20 +336,41 @@ class LlmSpec(Strict):
 
 
 class CriterionSpec(Strict):
-    metric: str
-    weight: float
-    params: dict[str, Any] = Field(default_factory=dict)
+    name: str = Field("", description="the table key; default = metric")
+    metric: str = Field(description="segment metric (registry name); default = the table key")
+    weight: float = Field(description="score += weight * metric; 0 drops the entry")
+    params: dict[str, Any] = Field(default_factory=dict, description="the metric's parameters")
     gate: str | None = Field(None, description="metric that must be >= gate_min for this term to count")
-    gate_min: float = 0.5
-    gate_params: dict[str, Any] = Field(default_factory=dict)
+    gate_min: float = Field(0.5, description="threshold of the gate metric")
+    gate_params: dict[str, Any] = Field(default_factory=dict, description="the gate metric's parameters")
     gate_fallback: float = Field(0.0, description="metric value used while the gate is closed: 0 = the term "
                                  "does not count; a penalty's worst value makes failing the gate never pay")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _name_and_metric(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            data = dict(data)
+            if "metric" not in data and isinstance(data.get("name"), str):
+                data["metric"] = data["name"]
+            if not data.get("name") and isinstance(data.get("metric"), str):
+                data["name"] = data["metric"]
+        return data
+
+
+def _drop_zero_weights(criteria: list[CriterionSpec]) -> list[CriterionSpec]:
+    return [c for c in criteria if c.weight != 0]
+
+
+Criteria = Annotated[list[CriterionSpec], BeforeValidator(_from_tables), AfterValidator(_unique_names),
+                     AfterValidator(_drop_zero_weights)]
 
 
 class TeacherSpec(Strict):
     """The scripted teacher: weighted segment metrics, plus B-Pref's imperfect-teacher models."""
 
-    criteria: list[CriterionSpec] = Field(default_factory=list)
+    criteria: Criteria = Field(default_factory=list, description="[teacher.criteria.NAME] tables: the "
+                               "segment score is the sum of weight * metric, in order")
     beta: float | None = Field(None, gt=0, description="stochastic: Bradley-Terry rationality; None = hard")
     epsilon: float = Field(0.0, ge=0, le=1, description="mistake: probability of flipping a label")
     skip: float | None = Field(None, description="skip: mark pairs incomparable (3) when both scores are "
@@ -268,29 +381,30 @@ class TeacherSpec(Strict):
 
 
 class PreferenceSpec(Strict):
-    enabled: bool = True
-    beta: float = Field(1.0, ge=0)
-    predictor: Literal["transformer", "mlp"] = "transformer"
-    seq_len: int = Field(1, ge=1, le=64)
-    layers: int = Field(6, ge=1, le=24)
-    embed_dim: int = Field(128, ge=8, le=2048)
-    heads: int = Field(8, ge=1, le=64)
-    mlp_hidden: list[int] = Field(default_factory=lambda: [256, 256])
-    ensemble_size: int = Field(9, ge=1, le=64)
-    keep: int = Field(3, ge=1, le=64)
-    n_min: int = Field(30, ge=0)
-    n_max: int = Field(90, ge=1)
-    alpha: float = Field(1.3, gt=0)
-    epsilon: float = Field(0.15, ge=0, lt=1)
-    val_fraction: float = Field(0.1, gt=0, lt=1)
-    dataset_size: int = Field(500, ge=1)
-    initial_pairs: int = Field(500, ge=1)
-    relabel_interval: int = Field(100, ge=1)
-    pairs_per_iteration: int = Field(1, ge=1)
-    sampling: Literal["latest", "full_process"] = "latest"
-    lr: float = Field(9e-4, gt=0)
-    weight_decay: float = Field(1e-4, ge=0)
-    batch_size: int = Field(256, ge=1)
+    enabled: bool = Field(True, description="false = PPO on the environment reward alone")
+    beta: float = Field(1.0, ge=0, description="PPO reward = r_E + beta * r_p (predicted preference reward)")
+    predictor: Literal["transformer", "mlp"] = Field("transformer", description="reward predictor model")
+    seq_len: int = Field(1, ge=1, le=64, description="policy steps of history the predictor sees")
+    layers: int = Field(6, ge=1, le=24, description="transformer layers")
+    embed_dim: int = Field(128, ge=8, le=2048, description="transformer width")
+    heads: int = Field(8, ge=1, le=64, description="attention heads (divide embed_dim)")
+    mlp_hidden: list[int] = Field(default_factory=lambda: [256, 256], description="mlp predictor hidden sizes")
+    ensemble_size: int = Field(9, ge=1, le=64, description="predictors trained (M)")
+    keep: int = Field(3, ge=1, le=64, description="best predictors (by validation loss) kept for the reward")
+    n_min: int = Field(30, ge=0, description="fewest pairs relabelled per round")
+    n_max: int = Field(90, ge=1, description="most pairs relabelled per round")
+    alpha: float = Field(1.3, gt=0, description="growth of the pairs per round")
+    epsilon: float = Field(0.15, ge=0, lt=1, description="label smoothing of the preference loss")
+    val_fraction: float = Field(0.1, gt=0, lt=1, description="share of the pairs held out for validation")
+    dataset_size: int = Field(500, ge=1, description="labelled pairs kept (FIFO)")
+    initial_pairs: int = Field(500, ge=1, description="pairs labelled before the first fit")
+    relabel_interval: int = Field(100, ge=1, description="PPO iterations between labelling rounds")
+    pairs_per_iteration: int = Field(1, ge=1, description="segment pairs collected per PPO iteration")
+    sampling: str = Field("latest", description="pair selector: 'latest' (this iteration's segments), "
+                          "'full_process' (a reservoir of all seen) or an installed plug-in's name")
+    lr: float = Field(9e-4, gt=0, description="predictor learning rate")
+    weight_decay: float = Field(1e-4, ge=0, description="predictor weight decay")
+    batch_size: int = Field(256, ge=1, description="predictor batch size, pairs")
     background: bool = Field(True, description="label and refit in a background thread while PPO goes on")
 
     @model_validator(mode="after")
@@ -305,44 +419,137 @@ class PreferenceSpec(Strict):
 
 
 class PpoSpec(Strict):
-    actor_hidden: list[int] = Field(default_factory=lambda: [512, 256, 128])
-    critic_hidden: list[int] = Field(default_factory=lambda: [512, 256, 128])
-    activation: Literal["elu", "relu", "tanh", "selu", "lrelu"] = "elu"
-    init_noise_std: float = Field(1.0, gt=0)
-    learning_rate: float = Field(1e-3, gt=0)
-    schedule: Literal["adaptive", "fixed"] = "adaptive"
-    desired_kl: float = Field(0.01, gt=0)
-    clip_param: float = Field(0.2, gt=0)
-    entropy_coef: float = Field(0.01, ge=0)
-    value_loss_coef: float = Field(1.0, ge=0)
-    num_learning_epochs: int = Field(5, ge=1)
-    num_mini_batches: int = Field(4, ge=1)
-    gamma: float = Field(0.99, gt=0, le=1)
-    lam: float = Field(0.95, ge=0, le=1)
-    max_grad_norm: float = Field(1.0, gt=0)
-    num_steps_per_env: int = Field(24, ge=1)
-    empirical_normalization: bool = False
+    actor_hidden: list[int] = Field(default_factory=lambda: [512, 256, 128], description="actor hidden sizes")
+    critic_hidden: list[int] = Field(default_factory=lambda: [512, 256, 128], description="critic hidden sizes")
+    activation: Literal["elu", "relu", "tanh", "selu", "lrelu"] = Field("elu", description="hidden activation")
+    init_noise_std: float = Field(1.0, gt=0, description="initial action noise std")
+    learning_rate: float = Field(1e-3, gt=0, description="initial learning rate")
+    schedule: Literal["adaptive", "fixed"] = Field("adaptive", description="learning rate from the KL, or fixed")
+    desired_kl: float = Field(0.01, gt=0, description="target KL of the adaptive schedule")
+    clip_param: float = Field(0.2, gt=0, description="PPO ratio clip")
+    entropy_coef: float = Field(0.01, ge=0, description="entropy bonus coefficient")
+    value_loss_coef: float = Field(1.0, ge=0, description="value loss coefficient")
+    num_learning_epochs: int = Field(5, ge=1, description="epochs per PPO update")
+    num_mini_batches: int = Field(4, ge=1, description="mini-batches per epoch")
+    gamma: float = Field(0.99, gt=0, le=1, description="discount")
+    lam: float = Field(0.95, ge=0, le=1, description="GAE lambda")
+    max_grad_norm: float = Field(1.0, gt=0, description="gradient norm clip")
+    num_steps_per_env: int = Field(24, ge=1, description="rollout steps per env per iteration")
+    empirical_normalization: bool = Field(False, description="normalise observations by running statistics")
     reward_scale: float = Field(1.0, gt=0, description="PPO sees reward_scale * (r_E + beta * r_p); the "
                                 "optimum is unchanged, the critic's targets are smaller")
 
 
 class TrainSpec(Strict):
-    iterations: int = Field(2000, ge=1)
-    save_interval: int = Field(50, ge=1)
-    run_dir: str = "runs"
-    device: Literal["cpu", "cuda"] = "cpu"
+    iterations: int = Field(2000, ge=1, description="PPO iterations")
+    save_interval: int = Field(50, ge=1, description="iterations between checkpoints")
+    run_dir: str = Field("runs", description="root folder of runs")
+    device: Literal["cpu", "cuda"] = Field("cpu", description="torch device of PPO and the predictor")
     torch_threads: int = Field(1, ge=1, description="1 is fastest beside MuJoCo's threads on a CPU")
 
 
+class SuccessCondition(Strict):
+    metric: str | None = Field(None, description="episode metric (registry name); default = the table key")
+    min: float | None = Field(None, description="holds when metric >= min")
+    max: float | None = Field(None, description="holds when metric <= max")
+    last_s: float | None = Field(None, gt=0, description="over the episode's last seconds only; None = whole")
+    params: dict[str, Any] = Field(default_factory=dict, description="the metric's parameters")
+    enabled: bool = Field(True, description="false drops the condition (e.g. one an extended file gives)")
+
+    @model_validator(mode="after")
+    def _bounded(self) -> SuccessCondition:
+        if self.min is None and self.max is None:
+            raise ValueError("give min, max or both")
+        return self
+
+
+class SuccessSpec(Strict):
+    description: str = Field("", description="what success means, printed by `lapp eval`")
+    no_termination: bool = Field(True, description="an episode that ends in a termination has failed")
+    conditions: dict[str, SuccessCondition] = Field(
+        default_factory=dict, description="[eval.success.conditions.NAME] tables: every one must hold")
+
+
+class EvalSpec(Strict):
+    success: SuccessSpec | None = Field(None, description="when an episode succeeded (lapp eval --metric "
+                                        "success_rate); None = not defined for the task")
+
+
 class TaskSpec(Strict):
-    task: TaskInfo
-    sim: SimSpec = Field(default_factory=SimSpec)
-    observation: ObservationSpec = Field(default_factory=ObservationSpec)
-    reward: dict[str, RewardTermSpec] = Field(default_factory=dict)
-    state: StateSpec = Field(default_factory=StateSpec)
-    prompt: PromptSpec = Field(default_factory=PromptSpec)
-    llm: LlmSpec = Field(default_factory=LlmSpec)
-    teacher: TeacherSpec = Field(default_factory=TeacherSpec)
-    preference: PreferenceSpec = Field(default_factory=PreferenceSpec)
-    ppo: PpoSpec = Field(default_factory=PpoSpec)
-    train: TrainSpec = Field(default_factory=TrainSpec)
+    task: TaskInfo = Field(description="name, description and extends")
+    sim: SimSpec = Field(default_factory=SimSpec, description="simulation")
+    observation: ObservationSpec = Field(default_factory=ObservationSpec, description="policy/critic inputs")
+    reward: dict[str, RewardTermSpec] = Field(default_factory=dict, description="environment reward terms: "
+                                              "NAME = { weight = w, params... }")
+    state: StateSpec = Field(default_factory=StateSpec, description="state the LLM and the predictor see")
+    prompt: PromptSpec = Field(default_factory=PromptSpec, description="the LLM prompt")
+    llm: LlmSpec = Field(default_factory=LlmSpec, description="the labeller")
+    teacher: TeacherSpec = Field(default_factory=TeacherSpec, description="the scripted teacher")
+    preference: PreferenceSpec = Field(default_factory=PreferenceSpec, description="preference learning")
+    ppo: PpoSpec = Field(default_factory=PpoSpec, description="PPO")
+    train: TrainSpec = Field(default_factory=TrainSpec, description="the run")
+    eval: EvalSpec = Field(default_factory=EvalSpec, description="lapp eval")
+
+
+# --- the schema, for `lapp tasks schema` ------------------------------------------------------------------
+
+def _type_name(annotation: Any) -> str:
+    """``float | None``, ``list[int]``, ``'a' | 'b'``: short and readable."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is Annotated:
+        return _type_name(args[0])
+    if origin is Literal:
+        return " | ".join(repr(a) for a in args)
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join("None" if a is type(None) else _type_name(a) for a in args)
+    if origin is not None:
+        name = getattr(origin, "__name__", str(origin))
+        return f"{name}[{', '.join(_type_name(a) for a in args)}]"
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    import typing
+
+    found = [annotation] if isinstance(annotation, type) and issubclass(annotation, BaseModel) else []
+    for arg in typing.get_args(annotation):
+        found += _models_in(arg)
+    return found
+
+
+def _default_text(info: Any) -> str:
+    if info.is_required():
+        return "required"
+    value = info.get_default(call_default_factory=True)
+    if isinstance(value, list) and value and isinstance(value[0], BaseModel):
+        return f"{len(value)} entries"
+    text = "None" if value is None else repr(value.model_dump() if isinstance(value, BaseModel) else value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def schema_rows(model: type[BaseModel] | None = None, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """``(dotted key, type, default, description)`` of every key a task file can hold, nested tables
+    flattened; NAME stands for the key of a named table (a criterion, a state variable, a reward term)."""
+    model = model or TaskSpec
+    rows: list[tuple[str, str, str, str]] = []
+    for name, info in model.model_fields.items():
+        key = f"{prefix}{name}"
+        inner = _models_in(info.annotation)
+        if key in NAMED_TABLES:  # tables of entries: the entry's fields, then order and enabled
+            rows.append((key, "tables", _default_text(info), info.description or ""))
+            if inner:
+                rows += [r for r in schema_rows(inner[0], f"{key}.NAME.") if not r[0].endswith(".NAME.name")]
+            rows += [(f"{key}.NAME.{k}", "int" if k == "order" else "bool", "required" if k == "order" else
+                      "True", text) for k, text in TABLE_KEYS.items()]
+        elif inner and _type_name(info.annotation).startswith("dict["):  # NAME = { ... }
+            rows.append((key, "tables", _default_text(info), info.description or ""))
+            rows += schema_rows(inner[0], f"{key}.NAME.")
+        elif inner:  # a nested table
+            rows.append((key, "table", "", info.description or ""))
+            rows += schema_rows(inner[0], f"{key}.")
+        else:
+            rows.append((key, _type_name(info.annotation), _default_text(info), info.description or ""))
+    return rows

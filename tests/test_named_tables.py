@@ -1,0 +1,208 @@
+"""Named tables (criteria, LLM/predictor state, observation terms), ``[eval.success]`` and the schema.
+
+``data/task_lists_snapshot.json`` was written from the list-syntax task files before they became named
+tables: every shipped task must give the consumers the same ordered lists (and the same everything else).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import typing
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel
+
+from lapp_cli.evaluation import metrics as em
+from lapp_cli.predictor.features import FeatureLayout
+from lapp_cli.spec import SpecError, TaskSpec, dumps_toml, load_task, models
+
+from .conftest import LAPP, TASKS
+
+SNAPSHOT = json.loads((Path(__file__).parent / "data" / "task_lists_snapshot.json").read_text())
+
+
+def write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def problems(path: Path, overrides: list[str] | None = None) -> list[tuple[str | None, str | None, str]]:
+    with pytest.raises(SpecError) as err:
+        load_task(path, overrides)
+    return [(p.file, p.key, p.message) for p in err.value.problems]
+
+
+def consumer_view(spec: TaskSpec) -> dict[str, typing.Any]:
+    """What the consumers read, in the snapshot's shape (tuples as lists, as JSON has them)."""
+    rule = em.success_rule(spec)
+    rest = json.loads(spec.model_dump_json())
+    rest["task"].pop("replace"), rest["task"].pop("extends"), rest.pop("observation"), rest.pop("eval")
+    assert rest["task"].pop("plugins") == []  # a field added after the snapshot; no shipped task uses it
+    rest["teacher"].pop("criteria")
+    for key in ("llm", "predictor", "predictor_components"):
+        rest["state"].pop(key)
+    return {
+        "criteria": [[c.metric, c.weight, c.params, c.gate, c.gate_min, c.gate_params, c.gate_fallback]
+                     for c in spec.teacher.criteria],
+        "llm": [[v.name, v.decimals, v.label] for v in spec.state.llm],
+        "predictor": list(spec.state.predictor),
+        "features": [[e.name, None if e.components is None else list(e.components), e.scale]
+                     for e in FeatureLayout.from_spec(spec.state, spec.observation).entries],
+        "policy": [[t.name, t.scale, t.noise] for t in spec.observation.policy],
+        "critic": None if spec.observation.critic is None else [[t.name, t.scale, t.noise]
+                                                                for t in spec.observation.critic],
+        "success": None if rule is None else {
+            "description": rule.description, "no_termination": rule.no_termination,
+            "conditions": [[c.metric, c.op, c.value, c.last_s, c.params] for c in rule.conditions]},
+        "rest": rest,
+    }
+
+
+# --- behaviour unchanged --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", sorted(SNAPSHOT))
+def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
+    assert consumer_view(load_task(TASKS / f"{name}.toml")) == SNAPSHOT[name]
+
+
+def test_shipped_variants_use_no_old_lists_and_no_wide_replace() -> None:
+    for path in TASKS.glob("*.toml"):
+        text = path.read_text()
+        assert "[[" not in text and "llm = [" not in text and "predictor = [" not in text, path.name
+    jump = load_task(TASKS / "jump.toml")
+    assert jump.task.replace == ["reward", "teacher.criteria"]
+
+
+@pytest.mark.parametrize("name", sorted(SNAPSHOT))
+def test_resolved_spec_reloads_to_the_same_spec(name: str, task_dir: Path) -> None:
+    spec = load_task(task_dir / f"{name}.toml")
+    again = load_task(write(task_dir / "resolved.toml", dumps_toml(spec)))
+    assert again.model_dump(exclude={"task"}) == spec.model_dump(exclude={"task"})
+    assert again.task.name == spec.task.name
+    assert dumps_toml(again) == dumps_toml(spec)
+
+
+def test_python_lists_still_validate() -> None:  # presets and tests build specs from lists
+    spec = load_task(TASKS / "bounding.toml")
+    assert TaskSpec.model_validate(spec.model_dump()) == spec
+    teacher = models.TeacherSpec(criteria=[models.CriterionSpec(metric="upright", weight=1.0),
+                                           models.CriterionSpec(metric="foot_slip", weight=0.0)])
+    assert [c.name for c in teacher.criteria] == ["upright"]  # weight 0 drops it here too
+    with pytest.raises(ValueError, match="more than one entry named 'command'"):
+        models.StateSpec(predictor=["command", "command"])
+
+
+# --- deltas ---------------------------------------------------------------------------------------------
+
+def test_a_variant_changes_adds_and_drops_single_entries(task_dir: Path) -> None:
+    path = write(task_dir / "v.toml", '[task]\nname = "v"\nextends = "plane.toml"\n'
+                 '[teacher.criteria]\nupright.weight = 5.0\nattitude_error.weight = 0\n'
+                 'foot_slip.enabled = false\nsync_error = { weight = -1.0, order = 15 }\n'
+                 '[state.llm]\nbase_rpy.decimals = 3\nfeet_heights = { decimals = 3, order = 5 }\n'
+                 '[observation.policy]\njoint_vel.noise = 1.5\nbase_height = { order = 35 }\n')
+    spec = load_task(path)
+    assert [(c.name, c.weight) for c in spec.teacher.criteria] == [
+        ("upright", 5.0), ("sync_error", -1.0), ("height_error", -2.0), ("velocity_error", -1.5)]
+    assert [(v.name, v.decimals) for v in spec.state.llm] == [
+        ("feet_heights", 3), ("command", 1), ("base_lin_vel", 2), ("base_ang_vel", 2), ("base_height", 2),
+        ("base_rpy", 3), ("feet_contacts", 0)]
+    policy = [(t.name, t.scale, t.noise) for t in spec.observation.policy]
+    assert policy[3] == ("base_height", 1.0, 0.0) and ("joint_vel", 0.05, 1.5) in policy
+    found = problems(path, ["state.llm.base_rpy.enabled=false"])  # the template still asks for it
+    assert len(found) == 1 and "names 'base_rpy', which is not in [state].llm" in found[0][2]
+    over = load_task(TASKS / "plane.toml", ["teacher.criteria.foot_slip.weight=0",
+                                            "state.predictor.command.enabled=false"])
+    assert "foot_slip" not in [c.name for c in over.teacher.criteria] and "command" not in over.state.predictor
+
+
+def test_backflip_success_rule_is_the_task_files(task_dir: Path) -> None:
+    flip = load_task(TASKS / "backflip.toml")
+    rule = em.success_rule(flip)
+    assert rule is not None and [(c.metric, c.op, c.value, c.last_s) for c in rule.conditions] == [
+        ("backflip_rotation", ">=", 330.0, None), ("base_contact_rate", "<=", 0.0, None), ("upright", ">=", 1.0, 0.5)]
+    assert em.success_rule(load_task(TASKS / "jump.toml")) is None
+    variant = write(task_dir / "v.toml", '[task]\nname = "flip2"\nextends = "backflip.toml"\n'
+                    '[eval.success.conditions]\nrotation.min = 300.0\nlanded_upright.enabled = false\n')
+    rule = em.success_rule(load_task(variant))
+    assert rule is not None and [(c.metric, c.value) for c in rule.conditions] == [
+        ("backflip_rotation", 300.0), ("base_contact_rate", 0.0)]
+    bad = write(task_dir / "b.toml", '[task]\nname = "b"\nextends = "plane.toml"\n'
+                '[eval.success.conditions]\nfoo = { metric = "upright" }\nbar = { metric = "uprigt", min = 1 }\n')
+    found = {key: msg for _, key, msg in problems(bad)}
+    assert "give min, max or both" in found["eval.success.conditions.foo"]
+
+
+# --- errors ---------------------------------------------------------------------------------------------
+
+def test_old_list_syntax_is_one_migration_line_per_section(task_dir: Path) -> None:
+    path = write(task_dir / "old.toml", '[task]\nname = "old"\nextends = "plane.toml"\n'
+                 '[state]\nllm = [{ name = "command", decimals = 1 }]\npredictor = ["command"]\n'
+                 '[[teacher.criteria]]\nmetric = "upright"\nweight = 1.0\n'
+                 '[[observation.critic]]\nname = "command"\n')
+    found = problems(path, ["observation.policy=[]"])
+    assert [(f, k) for f, k, _ in found] == [(str(path), "teacher.criteria"), (str(path), "state.llm"),
+                                             (str(path), "state.predictor"), ("--set", "observation.policy"),
+                                             (str(path), "observation.critic")]
+    for _, key, message in found:
+        assert message.startswith(f"a list is the old syntax; write [{key}.NAME] tables, e.g. [{key}")
+    out = subprocess.run([LAPP, "tasks", "validate", str(path)], capture_output=True, text=True)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 4 and "Traceback" not in out.stderr
+
+
+def test_entry_problems_name_the_entry(task_dir: Path) -> None:
+    path = write(task_dir / "bad.toml", '[task]\nname = "bad"\nextends = "plane.toml"\n'
+                 '[state.llm]\nfeet_heights = { decimals = 2 }\ncommand = { decimals = 9, ordr = 3 }\n'
+                 'base_height = { order = 20 }\nbase_rpy = { order = "x", name = "z" }\n'
+                 '[state.predictor]\nfeet_contacts = { order = 70, components = [1] }\n'
+                 '[teacher.criteria]\nfoo = 3\nupright = { weight = "x" }\nbar = { enabled = 1 }\n')
+    found = {key: (file, msg) for file, key, msg in problems(path)}
+    assert found["state.llm.feet_heights.order"][1].startswith("required key is missing")
+    assert found["state.llm.base_height.order"] == (str(path), "order 20 is also that of 'base_lin_vel'; "
+                                                    "orders must be unique in the section")
+    assert "expected an integer" in found["state.llm.base_rpy.order"][1]
+    assert "the table key ('base_rpy') is the state variable" in found["state.llm.base_rpy.name"][1]
+    assert "less than or equal to 6" in found["state.llm.command.decimals"][1]
+    assert "did you mean 'order'" in found["state.llm.command.ordr"][1]
+    assert "takes only order and enabled" in found["state.predictor.feet_contacts.components"][1]
+    assert found["teacher.criteria.foo"][1].startswith("expected a table")
+    assert "valid number" in found["teacher.criteria.upright.weight"][1]
+    assert "true or false" in found["teacher.criteria.bar.enabled"][1]
+    assert len([k for k in found if k == "teacher.criteria.foo"]) == 1
+
+
+# --- descriptions and the schema ------------------------------------------------------------------------
+
+def all_models(model: type[BaseModel] = TaskSpec, seen: set[type] | None = None) -> set[type[BaseModel]]:
+    seen = set() if seen is None else seen
+    seen.add(model)
+    for info in model.model_fields.values():
+        for inner in models._models_in(info.annotation):
+            if inner not in seen:
+                all_models(inner, seen)
+    return seen
+
+
+def test_every_field_has_a_description() -> None:
+    found = all_models()
+    assert {models.CriterionSpec, models.ObsTerm, models.LlmVar, models.SuccessCondition} <= found
+    missing = [f"{m.__name__}.{name}" for m in found for name, info in m.model_fields.items()
+               if not (info.description or "").strip()]
+    assert missing == []
+    assert all(text.strip() for text in models.TABLE_KEYS.values())
+    rows = models.schema_rows()
+    assert all(row[3] for row in rows) and len({row[0] for row in rows}) == len(rows)
+    keys = {row[0] for row in rows}
+    assert {"teacher.criteria.NAME.weight", "teacher.criteria.NAME.order", "state.predictor.NAME.enabled",
+            "observation.policy.NAME.scale", "eval.success.conditions.NAME.min", "reward.NAME.weight"} <= keys
+
+
+def test_tasks_schema_prints_plain_text() -> None:
+    out = subprocess.run([LAPP, "tasks", "schema", "teacher.criteria"], capture_output=True, text=True,
+                         env={"COLUMNS": "200", "PATH": ""})
+    assert out.returncode == 0, out.stderr
+    assert "teacher.criteria.NAME.gate_fallback" in out.stdout and "sim.dt" not in out.stdout
+    assert "[teacher.criteria.NAME] tables" in out.stdout  # brackets shown, not taken as rich markup
+    bad = subprocess.run([LAPP, "tasks", "schema", "nope"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "sections: eval, llm" in bad.stderr
