@@ -167,3 +167,32 @@ def test_sigkill_then_resume_restores_state_and_pays_nothing_twice(tmp_path: Pat
         assert resumed, "the resumed run labelled nothing"
         asked = {cache_key("openai/test-model", r["messages"], i) for r in resumed for i in range(r.get("n", 1))}
         assert not asked & cached_before, "a reply already paid for and cached was requested again"
+
+
+NAN_TERM = '''
+import torch
+from lapp_cli.rewards import REWARD_TERMS
+
+
+@REWARD_TERMS.register(requires=("time",))
+def nan_after_a_while(state):
+    """NaN once an episode is past 0.3 s: a broken reward term."""
+    t = state["time"].reshape(-1)
+    return torch.where(t > 0.3, torch.full_like(t, float("nan")), torch.zeros_like(t))
+'''
+
+
+def test_a_nan_reward_stops_the_run_with_one_line(tmp_path: Path) -> None:
+    """rsl_rl's check_nan runs on every step: a NaN reward is an error naming the iteration, not a policy
+    silently trained on NaN."""
+    (tmp_path / "broken.py").write_text(NAN_TERM)
+    task = tmp_path / "broken.toml"
+    task.write_text(f'[task]\nname = "broken"\nextends = "{TASKS / "plane.toml"}"\nplugins = ["broken.py"]\n'
+                    "[reward]\nnan_after_a_while = { weight = 1.0 }\n")
+    items = [*SMALL, "train.iterations=4", "preference.enabled=false"]
+    out = subprocess.run([LAPP, "train", str(task), "--run-dir", str(tmp_path / "runs"),
+                          *[a for i in items for a in ("--set", i)]], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "Traceback" not in out.stdout + out.stderr
+    errors = [line for line in out.stdout.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "NaN" in errors[0] and "iteration " in errors[0], out.stdout

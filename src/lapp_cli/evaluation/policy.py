@@ -45,7 +45,7 @@ def eval_spec(spec: TaskSpec, num_envs: int, command: float | None = None, rando
 
 
 def run_spec(run: RunDir, overrides: Sequence[str] = ()) -> TaskSpec:
-    return load_task(run.spec_file, list(overrides))
+    return load_task(run.spec_file, list(overrides), from_run=True)
 
 
 @dataclass
@@ -90,7 +90,7 @@ def load_policy(run: RunDir, checkpoint: str | int = "latest", *, num_envs: int 
     try:
         vecenv = LappVecEnv(env, None, device="cpu")
         with contextlib.redirect_stdout(io.StringIO()):  # rsl_rl prints the networks; stdout stays ours
-            runner = OnPolicyRunner(vecenv, rsl_rl_config(espec.ppo, espec.train.save_interval), log_dir=None,
+            runner = OnPolicyRunner(vecenv, rsl_rl_config(espec.ppo), log_dir=None,
                                     device="cpu")
         load_runner_state(runner, path / "policy.pt", {"actor": True, "critic": False, "optimizer": False,
                                                        "iteration": True, "rnd": False})

@@ -7,7 +7,11 @@ from typing import Any
 from lapp_cli.spec.models import PpoSpec
 
 
-def rsl_rl_config(ppo: PpoSpec, save_interval: int) -> dict[str, Any]:
+def rsl_rl_config(ppo: PpoSpec) -> dict[str, Any]:
+    """rsl_rl's train_cfg for ``OnPolicyRunner``, of which we use the algorithm and the networks, never
+    ``learn()``: so no ``save_interval`` (``train.save_interval`` drives our checkpointer) and no
+    ``check_for_nan`` (the loop runs rsl_rl's ``check_nan`` on every env step itself)."""
+
     def model(hidden: list[int], stochastic: bool) -> dict[str, Any]:
         cfg: dict[str, Any] = {"class_name": "MLPModel", "hidden_dims": list(hidden),
                                "activation": ppo.activation, "obs_normalization": ppo.empirical_normalization}
@@ -17,9 +21,7 @@ def rsl_rl_config(ppo: PpoSpec, save_interval: int) -> dict[str, Any]:
 
     return {
         "num_steps_per_env": ppo.num_steps_per_env,
-        "save_interval": save_interval,
         "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
-        "check_for_nan": True,
         "multi_gpu": None,
         "actor": model(ppo.actor_hidden, stochastic=True),
         "critic": model(ppo.critic_hidden, stochastic=False),

@@ -43,7 +43,7 @@ def _find_resumed(task: str | None, resume: str, overrides: list[str]) -> tuple[
         task_spec = load_task(resolve_task(task))
         root, name = task_spec.train.run_dir, task_spec.task.name
     run = RunDir.find(resume, root=root, task=name)
-    return run, load_task(run.spec_file, overrides)
+    return run, load_task(run.spec_file, overrides, from_run=True)
 
 
 def check_labeller_ready(spec: TaskSpec) -> None:
