@@ -38,7 +38,8 @@ class Backend(Protocol):
     num_envs: int
     num_actions: int
     dt: float  # policy step, seconds (physics dt x decimation)
-    state: dict[str, Tensor]  # live named state, each (num_envs, *shape), float32 on CPU
+    device: str  # where ``state`` lives ("cpu" for the MuJoCo and PyBullet backends)
+    state: dict[str, Tensor]  # live named state, each (num_envs, *shape), float32 torch tensors on ``device``
 
     def __init__(self, sim: SimSpec, device: str = "cpu") -> None: ...
 

@@ -1,4 +1,12 @@
-"""Bookkeeping shared by every backend, so the named state means the same thing on each simulator."""
+"""What every backend shares, so the named state means the same thing on each simulator.
+
+* ``BackendCore``: the constants, the named state, commands, pushes and the one named-state fill from a
+  ``RawReadout`` (what a backend reads from its simulator).  The readout and the fill are numpy: they meet
+  the CPU simulators' arrays, and ``state`` wraps those arrays without copies.
+* The bookkeeping (episode history, touch-downs, terminations, time-outs) is torch on the backend's
+  ``device``, working on ``state`` in place.
+* Spawns are drawn in numpy from the per-env random streams, the same draws on every backend.
+"""
 
 from __future__ import annotations
 
@@ -7,17 +15,20 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 from lapp_backends.base import StepResult
-from lapp_backends.rotations import from_pitch
+from lapp_backends.rotations import from_pitch, gravity_in_body, rotate_inverse, rpy
 
 if TYPE_CHECKING:
+    from lapp_backends.robots import Robot
     from lapp_backends.streams import EnvStreams
     from lapp_backends.terrain import Terrain
+    from torch import Tensor
 
     from lapp_cli.spec.models import ControlSpec, SimSpec, TerminationSpec
 
 
-def update_feet_air(state: dict[str, np.ndarray], last_contact: np.ndarray, dt: float) -> None:
+def update_feet_air(state: dict[str, Tensor], last_contact: Tensor, dt: float) -> None:
     """Touch-downs and air times from this policy step's foot contacts (in place; updates ``last_contact``).
 
     Contact is filtered over two steps (in contact now or on the previous step), so a one-step dropout of a
@@ -29,30 +40,30 @@ def update_feet_air(state: dict[str, np.ndarray], last_contact: np.ndarray, dt: 
     air = state["feet_air_time"]
     touchdown = filtered & (air > 0)  # in the air at the end of the previous step, touching now
     air += dt
-    state["feet_touchdown"][:] = touchdown
-    np.copyto(state["feet_last_air_time"], air, where=touchdown)
-    air[filtered] = 0.0
-    last_contact[:] = contact
+    state["feet_touchdown"].copy_(touchdown)
+    state["feet_last_air_time"].copy_(torch.where(touchdown, air, state["feet_last_air_time"]))
+    air.masked_fill_(filtered, 0.0)
+    last_contact.copy_(contact)
 
 
-def update_previous_step_entries(state: dict[str, np.ndarray], last_joint_vel: np.ndarray,
-                                 last_contact: np.ndarray, dt: float) -> None:
+def update_previous_step_entries(state: dict[str, Tensor], last_joint_vel: Tensor, last_contact: Tensor,
+                                 dt: float) -> None:
     """joint_acc, touch-downs / air times and base_height_max: the entries that need the previous step."""
-    np.subtract(state["joint_vel"], last_joint_vel, out=state["joint_acc"])
-    state["joint_acc"] /= dt
+    torch.sub(state["joint_vel"], last_joint_vel, out=state["joint_acc"])
+    state["joint_acc"].div_(dt)
     update_feet_air(state, last_contact, dt)
-    np.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
+    torch.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
 
 
-def terminated(termination: TerminationSpec, state: dict[str, np.ndarray]) -> np.ndarray:
+def terminated(termination: TerminationSpec, state: dict[str, Tensor]) -> Tensor:
     """Bool (num_envs,): the task's termination conditions on the named state."""
-    out = np.zeros(state["base_contact"].shape[0], dtype=bool)
+    out = torch.zeros_like(state["base_contact"][:, 0], dtype=torch.bool)
     if termination.base_contact:
         out |= state["base_contact"][:, 0] > 0
     if termination.max_roll is not None:
-        out |= np.abs(state["base_rpy"][:, 0]) > termination.max_roll
+        out |= state["base_rpy"][:, 0].abs() > termination.max_roll
     if termination.max_pitch is not None:
-        out |= np.abs(state["base_rpy"][:, 1]) > termination.max_pitch
+        out |= state["base_rpy"][:, 1].abs() > termination.max_pitch
     if termination.min_base_height is not None:
         out |= state["base_height"][:, 0] < termination.min_base_height
     return out
@@ -105,9 +116,8 @@ def draw_spawn(sim: SimSpec, terrain: Terrain, streams: EnvStreams, rows: np.nda
     return Spawn(np.column_stack([xy, ground + height]), quat, joints, base_vel)
 
 
-def start_episodes(state: dict[str, np.ndarray], rows: np.ndarray, last_joint_vel: np.ndarray,
-                   last_contact: np.ndarray) -> None:
-    """Clear the history entries of freshly reset envs (after their state was read)."""
+def start_episodes(state: dict[str, Tensor], rows: Tensor, last_joint_vel: Tensor, last_contact: Tensor) -> None:
+    """Clear the history entries of freshly reset envs (after their state was read); ``rows`` on the device."""
     for name in ("actions", "last_actions", "joint_acc", "feet_air_time", "feet_last_air_time",
                  "feet_touchdown", "time"):
         state[name][rows] = 0.0
@@ -118,42 +128,230 @@ def start_episodes(state: dict[str, np.ndarray], rows: np.ndarray, last_joint_ve
     last_contact[rows] = state["feet_contacts"][rows] > 0
 
 
-def begin_step(state: dict[str, np.ndarray], actions: Any, control: ControlSpec, default_pose: np.ndarray,
-               target: np.ndarray, last_joint_vel: np.ndarray) -> None:
-    """Store this step's actions (clipped) and the previous step's entries; write the PD targets."""
-    a = np.asarray(actions.detach().cpu().numpy() if hasattr(actions, "detach") else actions, dtype=np.float32)
-    state["last_actions"][:] = state["actions"]
-    np.clip(a, -control.clip_actions, control.clip_actions, out=state["actions"])
-    np.multiply(state["actions"], control.action_scale, out=target)
-    target += default_pose
-    state["last_base_rpy"][:] = state["base_rpy"]
-    state["last_projected_gravity"][:] = state["projected_gravity"]
-    last_joint_vel[:] = state["joint_vel"]
+def begin_step(state: dict[str, Tensor], actions: Tensor, control: ControlSpec, last_joint_vel: Tensor) -> None:
+    """Store this step's actions (clipped) and keep the previous step's entries."""
+    a = torch.as_tensor(actions).to(device=state["actions"].device, dtype=torch.float32)
+    state["last_actions"].copy_(state["actions"])
+    torch.clamp(a, -control.clip_actions, control.clip_actions, out=state["actions"])
+    state["last_base_rpy"].copy_(state["base_rpy"])
+    state["last_projected_gravity"].copy_(state["projected_gravity"])
+    last_joint_vel.copy_(state["joint_vel"])
 
 
-def finish_step(state: dict[str, np.ndarray], failed: np.ndarray, termination: TerminationSpec,
-                episode_step: np.ndarray, max_episode_length: int, resample_steps: int,
-                sample_commands: Callable[[np.ndarray], None]) -> StepResult:
+def finish_step(state: dict[str, Tensor], failed: Tensor, termination: TerminationSpec, episode_step: Tensor,
+                max_episode_length: int, resample_steps: int, sample_commands: Callable[[Tensor], None]) -> StepResult:
     """Terminations, time-outs and command resampling at the end of a policy step; invalid physics
     (``failed``) terminates those envs and is zeroed so rewards and observations stay finite until reset."""
-    import torch
-
     nan_resets = int(failed.sum())
     if nan_resets:
-        for arr in state.values():
-            np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        for tensor in state.values():
+            tensor.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
     ended = terminated(termination, state) | failed
     time_outs = (episode_step >= max_episode_length) & ~ended
-    due = np.flatnonzero((episode_step % resample_steps == 0) & ~ended & ~time_outs)
+    due = torch.nonzero((episode_step % resample_steps == 0) & ~ended & ~time_outs)[:, 0]
     if len(due):
         sample_commands(due)
-    return StepResult(terminated=torch.from_numpy(ended), time_outs=torch.from_numpy(time_outs),
-                      info={"nan_resets": nan_resets})
+    return StepResult(terminated=ended, time_outs=time_outs, info={"nan_resets": nan_resets})
 
 
 def ground_height_tensor(terrain: Terrain, x: Any, y: Any) -> Any:
-    """``Terrain.height`` for torch tensors (the Backend protocol's ``ground_height``)."""
-    import torch
-
+    """``Terrain.height`` for torch tensors (the Backend protocol's ``ground_height``), on ``x``'s device."""
     h = terrain.height(np.asarray(x.detach().cpu().numpy()), np.asarray(y.detach().cpu().numpy()))
-    return torch.from_numpy(h.astype(np.float32))
+    return torch.from_numpy(h.astype(np.float32)).to(x.device)
+
+
+CONTACT_FORCE = 1.0  # N: a foot / the base touches the ground above this force
+COLLISION_FORCE = 0.1  # N: a thigh / calf counts as a collision above this force
+MAX_SPEED = 500.0  # m/s or rad/s: any velocity beyond is an exploded simulation
+
+
+def norm3(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
+def default_pose(robot: Robot, groups: dict[str, float]) -> np.ndarray:
+    """Default joint angles from the spec's groups (hip_left/right, thigh_front/rear, calf)."""
+    out = []
+    for joint in robot.joint_names:
+        leg, part = joint[:2], joint.split("_")[1]
+        if part == "hip":
+            out.append(groups["hip_left"] if leg[1] == "L" else groups["hip_right"])
+        elif part == "thigh":
+            out.append(groups["thigh_front"] if leg[0] == "F" else groups["thigh_rear"])
+        else:
+            out.append(groups["calf"])
+    return np.array(out)
+
+
+@dataclass
+class RawReadout:
+    """What a backend reads from its simulator for some envs, in the named state's frames and units.
+
+    Positions are world, base orientation is w x y z, forces are those on the robot (n, k, 3)."""
+
+    base_pos: np.ndarray  # (n, 3) base link origin
+    base_quat: np.ndarray  # (n, 4)
+    lin_vel_world: np.ndarray  # (n, 3) base origin velocity
+    ang_vel_body: np.ndarray  # (n, 3)
+    ang_vel_world: np.ndarray  # (n, 3)
+    foot_pos: np.ndarray  # (n, feet, 3) sphere centres
+    foot_vel: np.ndarray  # (n, feet, 3)
+    foot_ang: np.ndarray  # (n, feet, 3)
+    foot_force: np.ndarray  # (n, feet, 3)
+    q: np.ndarray  # (n, joints)
+    qd: np.ndarray  # (n, joints)
+    torques: np.ndarray  # (n, joints)
+    base_forces: np.ndarray  # (n, k, 3): any of them above CONTACT_FORCE is a base contact
+    collision_forces: np.ndarray  # (n, m, 3): penalised-body contacts, above COLLISION_FORCE
+    collision_member: np.ndarray | None = None  # (m, bodies): which body each force belongs to (None: its own)
+
+
+class BackendCore:
+    """What every Go2-family backend does the same way: constants, named state, commands, pushes, bookkeeping.
+
+    A subclass calls ``_require_cpu`` and ``_setup_core`` in its constructor, then ``_setup_state``; reads its
+    simulator into a ``RawReadout`` and calls ``_fill``; applies the kicks ``_push_kicks`` draws.
+    """
+
+    device = "cpu"  # the CPU backends' named state: float32 tensors wrapping the numpy arrays (no copies)
+    num_envs: int
+    num_actions: int
+    dt: float
+    state: dict[str, Any]
+
+    @staticmethod
+    def _require_cpu(device: str, label: str) -> None:
+        if device != "cpu":
+            raise ValueError(f"the {label} backend fills CPU tensors; move them to the device above it")
+
+    def _setup_core(self, sim: SimSpec, robot: Robot) -> None:
+        from lapp_backends.streams import EnvStreams
+        from lapp_backends.terrain import build_terrain
+
+        self.sim, self.robot = sim, robot
+        self.terrain = build_terrain(sim.terrain, seed=sim.seed)
+        self.num_envs = sim.num_envs
+        self.num_actions = len(robot.joint_names)
+        self.decimation = sim.decimation
+        self.dt = sim.dt * sim.decimation
+        self.max_episode_length = max(1, round(sim.episode_length_s / self.dt))
+        self._streams = EnvStreams(self.num_envs, sim.seed)
+        self.default_joint_pos = default_pose(robot, sim.init.default_joint_pos)
+        joints = robot.actuated_joints
+        self._joint_lo = np.array([j.range[0] for j in joints])  # type: ignore[index]
+        self._joint_hi = np.array([j.range[1] for j in joints])  # type: ignore[index]
+        mid, half = 0.5 * (self._joint_lo + self._joint_hi), 0.5 * (self._joint_hi - self._joint_lo)
+        self._soft_lo = mid - sim.control.soft_joint_limit * half
+        self._soft_hi = mid + sim.control.soft_joint_limit * half
+        self._foot_radius = np.array([robot.foot_radius(f) for f in robot.feet])
+        self._resample_steps = max(1, round(sim.commands.resample_s / self.dt))
+        push = sim.randomization.push_interval_s
+        self._push_steps = max(1, round(push / self.dt)) if push else 0
+
+    def _setup_state(self) -> None:
+        """The named state as numpy arrays the simulator readout fills (``_np``) and the torch tensors on
+        ``device`` that share their memory (``state``); the bookkeeping works on the tensors."""
+        from lapp_cli.state import STATE_VARIABLES
+
+        n, dev = self.num_envs, self.device
+        self._np: dict[str, np.ndarray] = {
+            name: np.zeros((n, *var.shape), dtype=np.float32) for name, var in STATE_VARIABLES.items()}
+        self.state = {k: torch.from_numpy(v) for k, v in self._np.items()}
+        self.episode_step = torch.zeros(n, dtype=torch.int64, device=dev)
+        self._last_joint_vel = torch.zeros((n, self.num_actions), dtype=torch.float32, device=dev)
+        self._last_contact = torch.zeros((n, len(self.robot.feet)), dtype=torch.bool, device=dev)
+
+    # ------------------------------------------------------------------ protocol helpers
+    def ground_height(self, x: Any, y: Any) -> Any:
+        return ground_height_tensor(self.terrain, x, y)
+
+    def _rows(self, ids: Any) -> np.ndarray:
+        return env_rows(ids, self.num_envs)
+
+    def _begin_step(self, actions: Any) -> None:
+        """Store the actions and the previous step's entries; write the PD targets (float64, the simulator's)."""
+        c = self.sim.control
+        begin_step(self.state, actions, c, self._last_joint_vel)
+        np.multiply(self._np["actions"], c.action_scale, out=self._target)
+        self._target += self.default_joint_pos
+
+    def _finish_step(self, failed: np.ndarray) -> StepResult:
+        """Bookkeeping of the previous-step entries, then terminations, time-outs and command resampling."""
+        s, dt = self.state, self.dt
+        update_previous_step_entries(s, self._last_joint_vel, self._last_contact, dt)
+        self.episode_step += 1
+        s["time"][:, 0] = self.episode_step.double() * dt
+        return finish_step(s, torch.from_numpy(failed).to(self.device), self.sim.termination, self.episode_step,
+                           self.max_episode_length, self._resample_steps, self._sample_commands)
+
+    def _start_episodes(self, rows: np.ndarray) -> None:
+        """After the fresh episodes' state was read: clear their history, draw their commands."""
+        idx = torch.from_numpy(rows.astype(np.int64)).to(self.device)
+        start_episodes(self.state, idx, self._last_joint_vel, self._last_contact)
+        self.episode_step[idx] = 0
+        self._sample_commands(idx)
+
+    def _draw_spawn(self, rows: np.ndarray) -> Spawn:
+        return draw_spawn(self.sim, self.terrain, self._streams, rows, self.default_joint_pos,
+                          self._joint_lo, self._joint_hi)
+
+    def _push_kicks(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(envs, world xy velocity kicks) of the envs pushed this step, or None."""
+        if not self._push_steps:
+            return None
+        step = self.episode_step
+        due = torch.nonzero((step > 0) & (step % self._push_steps == 0))[:, 0].cpu().numpy()
+        if not len(due):
+            return None
+        v = self.sim.randomization.push_vel
+        return due, self._streams.uniform(due, -v, v, 2)
+
+    def _sample_commands(self, rows: Tensor) -> None:
+        """Fresh velocity commands for ``rows`` (on the device), each env from its own random stream."""
+        c = self.sim.commands
+        cmd = self.state["command"]
+        if not c.enabled:
+            cmd[rows] = 0.0
+            return
+        lo = np.array([c.lin_vel_x[0], c.lin_vel_y[0], c.ang_vel_yaw[0]])
+        hi = np.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
+        cmd[rows] = torch.from_numpy(self._streams.uniform(rows.cpu().numpy(), lo, hi, 3)).to(cmd)
+
+    # ------------------------------------------------------------------ the named-state fill
+    def _fill(self, rows: np.ndarray | slice, raw: RawReadout) -> None:
+        """Instantaneous entries of the state for ``rows`` from the simulator's raw readout."""
+        s, quat, pos = self._np, raw.base_quat, raw.base_pos
+        s["base_pos"][rows] = pos
+        s["base_lin_vel_world"][rows] = raw.lin_vel_world
+        s["base_lin_vel"][rows] = rotate_inverse(quat, raw.lin_vel_world)
+        s["base_ang_vel"][rows] = raw.ang_vel_body
+        s["base_ang_vel_world"][rows] = raw.ang_vel_world
+        s["projected_gravity"][rows] = gravity_in_body(quat)
+        s["base_rpy"][rows] = rpy(quat)
+        ground = self.terrain.height(pos[:, 0], pos[:, 1])
+        s["ground_height"][rows, 0] = ground
+        s["base_height"][rows, 0] = pos[:, 2] - ground
+
+        contact = norm3(raw.foot_force) > CONTACT_FORCE
+        s["feet_contact_forces"][rows] = raw.foot_force
+        s["feet_contacts"][rows] = contact
+        r, foot_pos, foot_vel, foot_ang = self._foot_radius, raw.foot_pos, raw.foot_vel, raw.foot_ang
+        bottom = foot_pos[:, :, 2] - r
+        s["feet_heights"][rows] = bottom - self.terrain.height(foot_pos[:, :, 0], foot_pos[:, :, 1])
+        # velocity of the sphere's lowest point: v + w x (0, 0, -r)
+        slip_x = foot_vel[:, :, 0] - r * foot_ang[:, :, 1]
+        slip_y = foot_vel[:, :, 1] + r * foot_ang[:, :, 0]
+        s["feet_slip_speed"][rows] = np.hypot(slip_x, slip_y) * contact
+
+        q = raw.q
+        s["joint_pos"][rows] = q
+        s["joint_vel"][rows] = raw.qd
+        s["joint_pos_rel"][rows] = q - self.default_joint_pos
+        s["joint_limit_violation"][rows] = (np.maximum(self._soft_lo - q, 0.0)
+                                            + np.maximum(q - self._soft_hi, 0.0))
+        s["torques"][rows] = raw.torques
+        s["base_contact"][rows, 0] = (norm3(raw.base_forces) > CONTACT_FORCE).any(axis=1)
+        hit = norm3(raw.collision_forces) > COLLISION_FORCE
+        if raw.collision_member is not None:
+            hit = (hit.astype(np.float32) @ raw.collision_member) > 0
+        s["collisions"][rows, 0] = hit.sum(axis=1)

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 from lapp_backends.common import update_feet_air
 
 DT = 0.02
 
 
 def run(sequence: list[int]) -> tuple[list[bool], list[float]]:
-    state = {"feet_contacts": np.zeros((1, 4), np.float32), "feet_air_time": np.zeros((1, 4), np.float32),
-             "feet_touchdown": np.zeros((1, 4), np.float32), "feet_last_air_time": np.zeros((1, 4), np.float32)}
-    last = np.zeros((1, 4), bool)
+    names = ("feet_contacts", "feet_air_time", "feet_touchdown", "feet_last_air_time")
+    state = {name: torch.zeros(1, 4) for name in names}
+    last = torch.zeros(1, 4, dtype=torch.bool)
     touchdowns, flights = [], []
     for c in sequence:
         state["feet_contacts"][0, 0] = c

@@ -27,7 +27,7 @@ from lapp_backends.robots import ROBOTS_DIR
 from lapp_cli.spec.models import SimSpec
 from lapp_cli.state import STATE_VARIABLES
 
-from .test_pybullet_backend import trot_action
+from .test_backend_conformance import trot_action
 
 torch.set_num_threads(1)
 STILL_START = {"joint_pos_scale": (1.0, 1.0), "base_vel": 0.0}

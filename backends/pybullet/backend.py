@@ -39,26 +39,13 @@ import numpy as np
 import pybullet as p
 import torch
 from lapp_backends.base import StepResult
-from lapp_backends.common import (
-    begin_step,
-    draw_spawn,
-    env_rows,
-    finish_step,
-    ground_height_tensor,
-    start_episodes,
-    update_previous_step_entries,
-)
-from lapp_backends.mujoco.backend import COLLISION_FORCE, CONTACT_FORCE, MAX_SPEED, default_pose
+from lapp_backends.common import MAX_SPEED, BackendCore, RawReadout
 from lapp_backends.pybullet.frames import InertialFrame, wxyz_to_xyzw, xyzw_to_wxyz
 from lapp_backends.pybullet.support import check_supported
 from lapp_backends.pybullet.terrain import ROBOT_GROUP, TERRAIN_GROUP, add_terrain
 from lapp_backends.pybullet.urdf import VELOCITY_LIMIT, build_urdf
 from lapp_backends.robots import Robot, load_robot
-from lapp_backends.rotations import gravity_in_body, rotate, rotate_inverse, rpy
-from lapp_backends.streams import EnvStreams
-from lapp_backends.terrain import build_terrain
-
-from lapp_cli.state import STATE_VARIABLES
+from lapp_backends.rotations import rotate, rotate_inverse
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import SimSpec
@@ -67,10 +54,6 @@ GRAVITY = 9.81  # m/s^2, MuJoCo's default
 SOLVER_ITERATIONS = 10  # PGS sweeps per physics step: the trot of the tests is the same from 5 to 50, 50 is ~2x slower
 MAX_ROBOTS_PER_CLIENT = 16  # measured in benchmarks/bench_pybullet.py
 URDF_FLAGS = p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER
-
-
-def _norm3(v: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
 
 
 @dataclass(frozen=True)
@@ -126,23 +109,14 @@ class Layout:
                    inertial=InertialFrame(np.array(dyn[3]), xyzw_to_wxyz(np.array(dyn[4]))))
 
 
-class PybulletBackend:
+class PybulletBackend(BackendCore):
     def __init__(self, sim: SimSpec, device: str = "cpu", robots_per_client: int | None = None) -> None:
-        if device != "cpu":
-            raise ValueError("the PyBullet backend fills CPU tensors; move them to the device above it")
+        self._require_cpu(device, "PyBullet")
         check_supported(sim)
-        self.sim = sim
-        self.robot = load_robot(sim.robot)
-        self.terrain = build_terrain(sim.terrain, seed=sim.seed)
-        self.num_envs = sim.num_envs
-        self.num_actions = len(self.robot.joint_names)
-        self.decimation = sim.decimation
-        self.dt = sim.dt * sim.decimation
-        self.max_episode_length = max(1, round(sim.episode_length_s / self.dt))
+        self._setup_core(sim, load_robot(sim.robot))
         per = robots_per_client or min(self.terrain.num_tiles, MAX_ROBOTS_PER_CLIENT)
         self.robots_per_client = max(1, min(per, self.num_envs))
         self.urdf = build_urdf(self.robot)
-        self._streams = EnvStreams(self.num_envs, sim.seed)
         self._setup_constants()
         self._setup_state()
         self.client_of = np.arange(self.num_envs) // self.robots_per_client  # env -> client number
@@ -161,19 +135,8 @@ class PybulletBackend:
 
     # ------------------------------------------------------------------ setup
     def _setup_constants(self) -> None:
-        robot, sim = self.robot, self.sim
-        self.default_joint_pos = default_pose(robot, sim.init.default_joint_pos)
-        joints = robot.actuated_joints
-        self._joint_lo = np.array([j.range[0] for j in joints])  # type: ignore[index]
-        self._joint_hi = np.array([j.range[1] for j in joints])  # type: ignore[index]
-        self._torque_limit = np.array([j.torque_limit for j in joints], dtype=np.float64)
-        mid, half = 0.5 * (self._joint_lo + self._joint_hi), 0.5 * (self._joint_hi - self._joint_lo)
-        self._soft_lo = mid - sim.control.soft_joint_limit * half
-        self._soft_hi = mid + sim.control.soft_joint_limit * half
-        self._foot_radius = np.array([robot.foot_radius(f) for f in robot.feet])
-        self._resample_steps = max(1, round(sim.commands.resample_s / self.dt))
-        push = sim.randomization.push_interval_s
-        self._push_steps = max(1, round(push / self.dt)) if push else 0
+        sim = self.sim
+        self._torque_limit = np.array([j.torque_limit for j in self.robot.actuated_joints], dtype=np.float64)
         # per-env contact and mass parameters: the description and terrain spec, or the randomisation draws
         n = self.num_envs
         self.ground_friction = np.full(n, sim.terrain.friction)
@@ -182,13 +145,8 @@ class PybulletBackend:
         self.added_mass = np.zeros(n)
 
     def _setup_state(self) -> None:
+        super()._setup_state()
         n = self.num_envs
-        self._np: dict[str, np.ndarray] = {
-            name: np.zeros((n, *var.shape), dtype=np.float32) for name, var in STATE_VARIABLES.items()}
-        self.state: dict[str, torch.Tensor] = {k: torch.from_numpy(v) for k, v in self._np.items()}
-        self.episode_step = np.zeros(n, dtype=np.int64)
-        self._last_joint_vel = np.zeros((n, self.num_actions), dtype=np.float32)
-        self._last_contact = np.zeros((n, 4), dtype=bool)
         self._target = np.tile(self.default_joint_pos, (n, 1))
         self._tau = np.zeros((n, self.num_actions))
         self._nan = np.zeros(n, dtype=bool)  # a non-finite state was caught during this policy step
@@ -249,15 +207,12 @@ class PybulletBackend:
             return
         self._randomize_model(rows)
         self._spawn(rows)
-        s = self._np
         self._read(rows, contacts=False)
-        start_episodes(s, rows, self._last_joint_vel, self._last_contact)
-        self.episode_step[rows] = 0
-        self._sample_commands(rows)
+        self._start_episodes(rows)
 
     def step(self, actions: torch.Tensor) -> StepResult:
         s = self._np
-        begin_step(s, actions, self.sim.control, self.default_joint_pos, self._target, self._last_joint_vel)
+        self._begin_step(actions)
         self._push()
 
         self._nan[:] = False
@@ -270,12 +225,7 @@ class PybulletBackend:
         with np.errstate(invalid="ignore"):
             speed = np.concatenate([s["base_lin_vel_world"], s["base_ang_vel"], s["joint_vel"]], axis=1)
             failed = self._nan | ~finite | ~(np.abs(speed).max(axis=1) < MAX_SPEED)
-        self._bookkeep()
-        return finish_step(s, failed, self.sim.termination, self.episode_step, self.max_episode_length,
-                           self._resample_steps, self._sample_commands)
-
-    def ground_height(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return ground_height_tensor(self.terrain, x, y)
+        return self._finish_step(failed)
 
     def close(self) -> None:
         for cid in self.clients:
@@ -326,26 +276,19 @@ class PybulletBackend:
                     np.zeros((n, 3)), np.zeros((n, 3)))
 
     def _push(self) -> None:
-        if not self._push_steps:
+        kicks = self._push_kicks()
+        if kicks is None:
             return
-        due = np.flatnonzero((self.episode_step > 0) & (self.episode_step % self._push_steps == 0))
-        if not len(due):
-            return
-        v = self.sim.randomization.push_vel
-        kick = self._streams.uniform(due, -v, v, 2)
+        due, kick = kicks
         for env, (dx, dy) in zip(due, kick, strict=True):
             cid, body = self.clients[self.client_of[env]], int(self.bodies[env])
             lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
             p.resetBaseVelocity(body, [lin[0] + dx, lin[1] + dy, lin[2]], ang, physicsClientId=cid)
 
     # ------------------------------------------------------------------ resets
-    def _rows(self, ids: torch.Tensor | np.ndarray | None) -> np.ndarray:
-        return env_rows(ids, self.num_envs)
-
     def _spawn(self, rows: np.ndarray) -> None:
         """Pose, velocity and joints of fresh episodes, drawn exactly as the MuJoCo backend draws them."""
-        spawn = draw_spawn(self.sim, self.terrain, self._streams, rows, self.default_joint_pos,
-                           self._joint_lo, self._joint_hi)
+        spawn = self._draw_spawn(rows)
         self._place(rows, spawn.pos, spawn.quat, spawn.joints, spawn.base_vel[:, :3], spawn.base_vel[:, 3:])
         self._target[rows] = self.default_joint_pos
 
@@ -381,16 +324,6 @@ class PybulletBackend:
             for env in rows:
                 self._apply_model(int(env), self.clients[self.client_of[env]])
 
-    def _sample_commands(self, rows: np.ndarray) -> None:
-        c = self.sim.commands
-        cmd = self._np["command"]
-        if not c.enabled:
-            cmd[rows] = 0.0
-            return
-        lo = np.array([c.lin_vel_x[0], c.lin_vel_y[0], c.ang_vel_yaw[0]])
-        hi = np.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
-        cmd[rows] = self._streams.uniform(rows, lo, hi, 3)
-
     # ------------------------------------------------------------------ state
     def _read_raw(self, rows: np.ndarray, contacts: bool) -> dict[str, np.ndarray]:
         """The simulator's state of ``rows`` in arrays (PyBullet's frames), contact forces summed per link."""
@@ -422,60 +355,25 @@ class PybulletBackend:
 
     def _read(self, rows: np.ndarray, contacts: bool) -> np.ndarray:
         """Instantaneous entries of the state for ``rows``; returns which rows were finite."""
-        s, raw = self._np, self._read_raw(rows, contacts)
+        raw = self._read_raw(rows, contacts)
         ok = np.ones(len(rows), dtype=bool)
         for arr in raw.values():
             ok &= np.isfinite(arr.reshape(len(rows), -1)).all(axis=1)
-        frame = self.layout.inertial
-        with np.errstate(invalid="ignore", over="ignore"):
-            pos, quat = frame.link_pose(raw["com_pos"], xyzw_to_wxyz(raw["com_quat"]))
-            ang_w = raw["ang"]
-            lin_w = frame.origin_velocity(raw["com_vel"], ang_w, quat)
-            ang_b = rotate_inverse(quat, ang_w)
-        s["base_pos"][rows] = pos
-        s["base_lin_vel_world"][rows] = lin_w
-        s["base_lin_vel"][rows] = rotate_inverse(quat, lin_w)
-        s["base_ang_vel"][rows] = ang_b
-        s["base_ang_vel_world"][rows] = ang_w
-        s["projected_gravity"][rows] = gravity_in_body(quat)
-        s["base_rpy"][rows] = rpy(quat)
-        ground = self.terrain.height(pos[:, 0], pos[:, 1])
-        s["ground_height"][rows, 0] = ground
-        s["base_height"][rows, 0] = pos[:, 2] - ground
-
         lay, force = self.layout, raw["force"]
-        foot_force = force[:, lay.foot_columns]
-        contact = _norm3(foot_force) > CONTACT_FORCE
-        s["feet_contact_forces"][rows] = foot_force
-        s["feet_contacts"][rows] = contact
-        r = self._foot_radius
-        foot_pos, foot_vel, foot_ang = raw["foot_pos"], raw["foot_vel"], raw["foot_ang"]
-        bottom = foot_pos[:, :, 2] - r
-        s["feet_heights"][rows] = bottom - self.terrain.height(foot_pos[:, :, 0], foot_pos[:, :, 1])
-        # velocity of the sphere's lowest point: v + w x (0, 0, -r)
-        slip_x = foot_vel[:, :, 0] - r * foot_ang[:, :, 1]
-        slip_y = foot_vel[:, :, 1] + r * foot_ang[:, :, 0]
-        s["feet_slip_speed"][rows] = np.hypot(slip_x, slip_y) * contact
-
         q, qd = raw["q"], raw["qd"]
-        s["joint_pos"][rows] = q
-        s["joint_vel"][rows] = qd
-        s["joint_pos_rel"][rows] = q - self.default_joint_pos
-        s["joint_limit_violation"][rows] = (np.maximum(self._soft_lo - q, 0.0)
-                                            + np.maximum(q - self._soft_hi, 0.0))
         if not contacts:  # a fresh episode: the torques the PD law gives at the spawn pose (MuJoCo's forward)
             self._tau[rows] = self._pd(q, qd, self._target[rows])
-        s["torques"][rows] = self._tau[rows]
-        s["base_contact"][rows, 0] = (_norm3(force[:, lay.base_columns]) > CONTACT_FORCE).any(axis=1)
-        s["collisions"][rows, 0] = (_norm3(force[:, lay.penalised_columns]) > COLLISION_FORCE).sum(axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            pos, quat = lay.inertial.link_pose(raw["com_pos"], xyzw_to_wxyz(raw["com_quat"]))
+            ang_w = raw["ang"]
+            lin_w = lay.inertial.origin_velocity(raw["com_vel"], ang_w, quat)
+            ang_b = rotate_inverse(quat, ang_w)
+        self._fill(rows, RawReadout(
+            base_pos=pos, base_quat=quat, lin_vel_world=lin_w, ang_vel_body=ang_b, ang_vel_world=ang_w,
+            foot_pos=raw["foot_pos"], foot_vel=raw["foot_vel"], foot_ang=raw["foot_ang"],
+            foot_force=force[:, lay.foot_columns], q=q, qd=qd, torques=self._tau[rows],
+            base_forces=force[:, lay.base_columns], collision_forces=force[:, lay.penalised_columns]))
         return ok
-
-    def _bookkeep(self) -> None:
-        """Entries that depend on the previous policy step (all envs)."""
-        s, dt = self._np, self.dt
-        update_previous_step_entries(s, self._last_joint_vel, self._last_contact, dt)
-        self.episode_step += 1
-        s["time"][:, 0] = self.episode_step * dt
 
     def __repr__(self) -> str:
         return (f"PybulletBackend(robot={self.robot.name!r}, terrain={self.terrain.kind!r}, "
