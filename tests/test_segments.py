@@ -140,3 +140,25 @@ def test_capture_names_cover_prompt_predictor_and_teacher_metrics() -> None:
     assert len(names) == len(set(names))
     buf = buffer_for(spec, num_envs=3)
     assert spec.prompt.segment_length == buf.T and buf.dt == pytest.approx(spec.sim.policy_dt)
+
+
+def test_torch_records_stay_on_the_device_and_match_numpy_records() -> None:
+    """Tensors in: the rolling records are tensors on their device (host numpy only at end_iteration), and
+    every window, candidate and pair is the same as with numpy in, including the bounded merge's draws."""
+    rng = np.random.default_rng(3)
+    steps = [(rng.normal(size=(5, 3)).astype(np.float32), rng.random(5) < 0.3) for _ in range(60)]
+    out = {}
+    for kind in ("numpy", "torch"):
+        buf = SegmentBuffer(["base_lin_vel"], 5, 3, dt=0.02, seed=1)
+        wrap = torch.as_tensor if kind == "torch" else (lambda a: a)
+        for t, (x, done) in enumerate(steps):
+            buf.record({"base_lin_vel": wrap(x)})
+            buf.end_episodes(wrap(done) if t % 2 else np.flatnonzero(done))  # masks and ids
+            if kind == "torch":
+                assert isinstance(buf._ring["base_lin_vel"], torch.Tensor) and buf.device == torch.device("cpu")
+        assert buf._finished_n <= 4 * 5  # the bounded merge ran (60 steps, no end_iteration)
+        buf.end_iteration(0)
+        out[kind] = (buf.latest["base_lin_vel"], buf.sample_pairs(3).segments["base_lin_vel"], buf.ready())
+    for a, b in zip(out["numpy"], out["torch"], strict=True):
+        assert isinstance(b, np.ndarray)
+        np.testing.assert_array_equal(a, b)

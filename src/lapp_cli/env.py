@@ -5,6 +5,10 @@ Per policy step (the order matters):
 2. the env reward is computed on that state, and every listener sees it (segment capture, the preference
    reward's history windows) — so the last step of an episode is rewarded and recorded as it happened;
 3. finished envs are reset, listeners are told which, and the observation is built from the new state.
+
+Device: the backend declares where its named state lives (``backend.device``; "cpu" for a backend that
+does not say).  Everything the env keeps per step (episode lengths, observation noise, the reset ids) is on
+that device, so nothing is copied to the host and back on the step path; actions are moved to it once.
 """
 
 from __future__ import annotations
@@ -18,9 +22,17 @@ from lapp_cli.observations import ObservationBuilder
 from lapp_cli.rewards.compose import RewardComposer
 
 if TYPE_CHECKING:
+    import torch
     from torch import Tensor
 
     from lapp_cli.spec.models import TaskSpec
+
+
+def backend_device(backend: Any) -> torch.device:
+    """The device a backend's named state lives on: its ``device`` attribute, "cpu" when it has none."""
+    import torch
+
+    return torch.device(getattr(backend, "device", "cpu"))
 
 
 class StepListener(Protocol):
@@ -44,27 +56,34 @@ class EnvStep:
 
 
 class TaskEnv:
-    def __init__(self, spec: TaskSpec, device: str = "cpu", obs_noise: bool = True,
+    def __init__(self, spec: TaskSpec, device: str | None = None, obs_noise: bool = True,
                  backend_factory: Callable[..., Any] | None = None) -> None:
+        """``device``: None takes the backend's; a device given must be the backend's (``ValueError`` if
+        not: move tensors to another device above the env, as ``LappVecEnv`` does for the policy)."""
         import torch
         from lapp_backends import load_backend_class
 
         self.spec = spec
         factory = backend_factory or load_backend_class(spec.sim.backend)
-        self.backend = factory(spec.sim, device="cpu")
-        self.device = device
+        self.backend = factory(spec.sim) if device is None else factory(spec.sim, device=device)
+        self.device = backend_device(self.backend)
+        if device is not None and torch.device(device) != self.device:
+            self.backend.close()
+            raise ValueError(f"TaskEnv device {device!r} differs from the backend's ({self.device}); leave it "
+                             "out to use the backend's device")
         self.num_envs: int = self.backend.num_envs
         self.num_actions: int = self.backend.num_actions
         self.dt: float = self.backend.dt
         self.max_episode_length = round(spec.sim.episode_length_s / self.dt)
-        generator = torch.Generator().manual_seed(spec.sim.seed + 7)
+        # the noise stream: seeded as before; on the CPU the draws are the same as they have always been
+        generator = torch.Generator(device=self.device).manual_seed(spec.sim.seed + 7)
         self.obs_builder = ObservationBuilder(spec.observation.policy, generator)
         self.critic_builder = (ObservationBuilder(spec.observation.critic, generator)
                                if spec.observation.critic else self.obs_builder)
         self.obs_noise = obs_noise
         self.reward = RewardComposer(spec.reward, self.dt)
         self.listeners: list[StepListener] = []
-        self.episode_length = torch.zeros(self.num_envs, dtype=torch.long)
+        self.episode_length = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self.nan_resets = 0
         self.physics_seconds = 0.0  # wall time inside backend.step (for the time shares lapp train reports)
         self.backend.reset()
@@ -86,7 +105,7 @@ class TaskEnv:
     def reset_all(self) -> tuple[Tensor, Tensor]:
         import torch
 
-        ids = torch.arange(self.num_envs)
+        ids = torch.arange(self.num_envs, device=self.device)
         self.backend.reset(ids)
         self.episode_length.zero_()
         self.reward.episode_sums_and_reset(ids)
@@ -98,7 +117,7 @@ class TaskEnv:
 
     def step(self, actions: Tensor) -> EnvStep:
         start = time.perf_counter()
-        result = self.backend.step(actions.to("cpu"))
+        result = self.backend.step(actions.to(self.device))
         self.physics_seconds += time.perf_counter() - start
         reward, _ = self.reward(self.state)
         dones = result.terminated | result.time_outs
@@ -106,7 +125,8 @@ class TaskEnv:
             listener.on_step(self.state, dones)
         self.episode_length += 1
         log: dict[str, Any] = {}
-        nan = int(result.info.get("nan_resets", 0))
+        nan = result.info.get("nan_resets", 0)
+        nan = nan if isinstance(nan, int) else int(nan)  # a plain int from the backends: no host sync
         self.nan_resets += nan
         ids = dones.nonzero().flatten()
         if len(ids):

@@ -13,7 +13,13 @@ pairs of distinct segments with a pair selector from ``PAIR_SELECTORS`` (built i
 "full_process"; installed packages add more through the ``lapp.pair_selectors`` entry-point group) and
 returns a ``PairSet`` (see ``lapp_cli.pairs``).
 
-Torch tensors or numpy arrays go in, float32 numpy comes out; torch is never imported here.
+Torch tensors or numpy arrays go in, float32 numpy comes out.  The rolling per-step records (the ring, the
+per-env step counters, the windows of episodes that ended this iteration) are kept where the state lives:
+torch tensors on the state's device (``device``, or the first recorded tensor's) when tensors go in, so a
+GPU rollout is not copied to the host every step; numpy when only numpy goes in (then torch is never
+imported here).  They move to host numpy once per iteration, in ``end_iteration`` (and in
+``windows``/``ready``, which are for callers outside the hot path).  Pairs, the pool and ``PairSet`` stay
+numpy (the file format).
 """
 
 from __future__ import annotations
@@ -44,8 +50,88 @@ def done_ids(done: Any) -> np.ndarray:
     return np.flatnonzero(d) if d.dtype == np.bool_ else d.astype(np.int64).ravel()
 
 
-def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+class _NumpyRecords:
+    """Array operations of the rolling records on the host (numpy input only)."""
+
+    device = None
+
+    def zeros(self, shape: tuple[int, ...], integer: bool = False) -> np.ndarray:
+        return np.zeros(shape, dtype=np.int64 if integer else np.float32)
+
+    def values(self, x: Any) -> np.ndarray:
+        return to_numpy(x)
+
+    def envs(self, done: Any) -> tuple[np.ndarray, bool]:
+        """(ids or mask, is_mask) from a bool mask or ids."""
+        d = done.detach().cpu().numpy() if hasattr(done, "detach") else np.asarray(done)
+        return (d, True) if d.dtype == np.bool_ else (d.astype(np.int64).ravel(), False)
+
+    def nonzero(self, mask: np.ndarray) -> np.ndarray:
+        return np.flatnonzero(mask)
+
+    def restart(self, count: np.ndarray, envs: np.ndarray, is_mask: bool) -> None:
+        count[envs] = 0
+
+    def index(self, ids: np.ndarray) -> np.ndarray:
+        return ids
+
+    def arange(self, n: int) -> np.ndarray:
+        return np.arange(n)
+
+    def concat(self, parts: list[Any]) -> Any:
+        return np.concatenate(parts)
+
+    def host(self, x: Any) -> np.ndarray:
+        return x
+
+
+class _TorchRecords:
+    """The same on a torch device: nothing here copies to the host except ``host``."""
+
+    def __init__(self, device: Any) -> None:
+        import torch
+
+        self.torch = torch
+        self.device = torch.device(device)
+
+    def zeros(self, shape: tuple[int, ...], integer: bool = False) -> Any:
+        t = self.torch
+        return t.zeros(shape, dtype=t.long if integer else t.float32, device=self.device)
+
+    def values(self, x: Any) -> Any:
+        t = self.torch
+        if isinstance(x, t.Tensor):
+            return x.detach().to(self.device, t.float32)  # no copy for a float32 tensor already there
+        return t.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+
+    def envs(self, done: Any) -> tuple[Any, bool]:
+        t = self.torch
+        d = done.detach().to(self.device) if isinstance(done, t.Tensor) else t.as_tensor(np.asarray(done),
+                                                                                            device=self.device)
+        return (d, True) if d.dtype == t.bool else (d.to(t.long).flatten(), False)
+
+    def nonzero(self, mask: Any) -> Any:
+        return mask.nonzero().flatten()
+
+    def restart(self, count: Any, envs: Any, is_mask: bool) -> None:
+        if is_mask:
+            count.masked_fill_(envs, 0)  # a mask write: no wait for the device to count the envs
+        else:
+            count[envs] = 0
+
+    def index(self, ids: np.ndarray) -> Any:
+        return self.torch.as_tensor(ids, device=self.device)
+
+    def arange(self, n: int) -> Any:
+        return self.torch.arange(n, device=self.device)
+
+    def concat(self, parts: list[Any]) -> Any:
+        return self.torch.cat(parts)
+
+    def host(self, x: Any) -> np.ndarray:
+        return x.cpu().numpy()  # the once-per-iteration copy
+
+
 
 
 def capture_names(spec: TaskSpec) -> list[str]:
@@ -67,7 +153,10 @@ class SegmentBuffer:
     """Rolling capture of ``names`` for ``num_envs`` envs over the last ``segment_length`` steps."""
 
     def __init__(self, names: Sequence[str], num_envs: int, segment_length: int, *, dt: float,
-                 pool_size: int = 20000, seed: int = 0, meta: Mapping[str, Any] | None = None) -> None:
+                 pool_size: int = 20000, seed: int = 0, meta: Mapping[str, Any] | None = None,
+                 device: Any | None = None) -> None:
+        """``device``: the torch device the rolling records live on; None = the device of the first tensor
+        recorded (numpy, on the host, when the first record holds no tensor)."""
         if segment_length < 1 or num_envs < 1:
             raise ValueError("segment_length and num_envs must be positive")
         self.names = list(dict.fromkeys(names))
@@ -76,10 +165,11 @@ class SegmentBuffer:
         self.meta = {"dt": dt, **dict(meta or {})}
         self.rng = np.random.default_rng(seed)
         self.next_pair_id = 0
-        self._ring: dict[str, np.ndarray] = {}
+        self._ops: _NumpyRecords | _TorchRecords | None = None if device is None else _TorchRecords(device)
+        self._ring: dict[str, Any] = {}  # name -> (num_envs, T, *shape) float32, numpy or on the device
         self._pos = 0  # next ring slot to write
-        self._count = np.zeros(num_envs, dtype=np.int64)  # steps recorded since each env's reset
-        self._finished: list[dict[str, np.ndarray]] = []  # windows of episodes ended this iteration
+        self._count: Any = None  # (num_envs,) steps recorded since each env's reset
+        self._finished: list[dict[str, Any]] = []  # windows of episodes ended this iteration
         self._finished_n = 0
         self.latest: dict[str, np.ndarray] = {}
         self.latest_iteration = -1
@@ -88,67 +178,96 @@ class SegmentBuffer:
         self._pool_n = 0
         self.seen = 0  # segments ever offered to the pool
 
+    @property
+    def device(self) -> Any:
+        """The torch device of the rolling records; None while on the host (numpy) or not yet known."""
+        return None if self._ops is None else self._ops.device
+
+    def _records(self, values: Mapping[str, Any] | None = None) -> _NumpyRecords | _TorchRecords:
+        if self._ops is None:
+            first = next((v for v in (values or {}).values() if hasattr(v, "detach")), None)
+            self._ops = _TorchRecords(first.device) if first is not None else _NumpyRecords()
+        if self._count is None:
+            self._count = self._ops.zeros((self.num_envs,), integer=True)
+        return self._ops
+
     # --- capture -------------------------------------------------------------------------------
 
     def record(self, state: Mapping[str, Any], actions: Any | None = None,
                extra: Mapping[str, Any] | None = None) -> None:
         """Store one policy step of every env. ``actions`` is stored as ``actions``; ``extra`` holds
-        further named arrays (e.g. the policy observation) of shape (num_envs, ...)."""
+        further named arrays (e.g. the policy observation) of shape (num_envs, ...).  Tensors are copied
+        into the ring on their device, not through the host."""
         values = dict(state)
         if actions is not None:
             values["actions"] = actions
         values.update(extra or {})
+        ops = self._records({n: values[n] for n in self.names if n in values})
         for name in self.names:
             if name not in values:
                 raise KeyError(f"segment capture needs {name!r}, which the state does not hold "
                                f"(have: {', '.join(sorted(values))})")
-            arr = to_numpy(values[name])
+            arr = ops.values(values[name])
             if arr.ndim == 1:
                 arr = arr[:, None]
             if arr.shape[0] != self.num_envs:
                 raise ValueError(f"{name!r} has {arr.shape[0]} envs, expected {self.num_envs}")
             ring = self._ring.get(name)
             if ring is None:
-                ring = self._ring[name] = np.zeros((self.num_envs, self.T, *arr.shape[1:]), dtype=np.float32)
+                ring = self._ring[name] = ops.zeros((self.num_envs, self.T, *arr.shape[1:]))
             ring[:, self._pos] = arr
         self._pos = (self._pos + 1) % self.T
         self._count += 1
 
     def ready(self) -> np.ndarray:
-        """Boolean (num_envs,): envs whose current episode holds a full window."""
-        return self._count >= self.T
+        """Boolean (num_envs,): envs whose current episode holds a full window (on the host)."""
+        ops = self._records()
+        return np.asarray(ops.host(self._count >= self.T))
 
-    def windows(self, env_ids: Iterable[int] | np.ndarray) -> dict[str, np.ndarray]:
-        """The last T recorded steps of ``env_ids``, oldest first: name -> (k, T, *shape)."""
-        ids = np.asarray(list(env_ids) if not isinstance(env_ids, np.ndarray) else env_ids, dtype=np.int64)
-        order = (self._pos + np.arange(self.T)) % self.T
+    def _windows(self, ids: Any) -> dict[str, Any]:
+        """Where the records are: the last T recorded steps of envs ``ids``, oldest first."""
+        order = (self._pos + self._records().arange(self.T)) % self.T
         return {name: ring[ids][:, order] for name, ring in self._ring.items()}
 
+    def windows(self, env_ids: Iterable[int] | np.ndarray) -> dict[str, np.ndarray]:
+        """The last T recorded steps of ``env_ids``, oldest first: name -> (k, T, *shape), host numpy."""
+        ids = np.asarray(list(env_ids) if not isinstance(env_ids, np.ndarray) else env_ids, dtype=np.int64)
+        ops = self._records()
+        return {name: ops.host(w) for name, w in self._windows(ops.index(ids)).items()}
+
     def end_episodes(self, done: Any) -> None:
-        """Envs in ``done`` (a bool mask or env ids) finished an episode with the step just recorded."""
-        ids = done_ids(done)
-        if ids.size == 0:
-            return
-        full = ids[self._count[ids] >= self.T]
-        if full.size:
-            self._finished.append(self.windows(full))
-            self._finished_n += full.size
+        """Envs in ``done`` (a bool mask or env ids, torch or numpy) finished an episode with the step just
+        recorded.  On a device nothing is copied to the host: a mask with no env set changes nothing."""
+        ops = self._records()
+        count = self._count
+        envs, is_mask = ops.envs(done)
+        if is_mask:
+            full = ops.nonzero(envs & (count >= self.T))
+        else:
+            if envs.shape[0] == 0:
+                return
+            full = envs[count[envs] >= self.T]
+        ops.restart(count, envs, is_mask)
+        if full.shape[0]:
+            self._finished.append(self._windows(full))
+            self._finished_n += int(full.shape[0])
             if self._finished_n > 4 * self.num_envs:  # end_iteration not called for long: stay bounded
-                merged = _concat(self._finished)
-                keep = self.rng.choice(self._finished_n, size=2 * self.num_envs, replace=False)
+                merged = {k: ops.concat([p[k] for p in self._finished]) for k in self._finished[0]}
+                keep = ops.index(self.rng.choice(self._finished_n, size=2 * self.num_envs, replace=False))
                 self._finished = [{k: v[keep] for k, v in merged.items()}]
                 self._finished_n = 2 * self.num_envs
-        self._count[ids] = 0
 
     # --- per iteration -------------------------------------------------------------------------
 
     def end_iteration(self, iteration: int) -> int:
         """Close iteration ``iteration``: its windows become the "latest" candidates and are offered to the
-        pool. Returns how many candidates there are."""
-        ready = np.flatnonzero(self.ready())
-        parts = ([self.windows(ready)] if ready.size else []) + self._finished
+        pool (the records' one move to the host per iteration). Returns how many candidates there are."""
+        ops = self._records()
+        ready = ops.nonzero(self._count >= self.T)
+        parts = ([self._windows(ready)] if ready.shape[0] else []) + self._finished
         self._finished, self._finished_n = [], 0
-        self.latest, self.latest_iteration = (_concat(parts) if parts else {}), iteration
+        latest = {k: ops.host(ops.concat([p[k] for p in parts])) for k in parts[0]} if parts else {}
+        self.latest, self.latest_iteration = latest, iteration
         if parts:
             self._offer_to_pool(self.latest, iteration)
         return self.latest_count
@@ -262,8 +381,9 @@ def select(name: str, buffer: SegmentBuffer, num_pairs: int) -> tuple[dict[str, 
     return segs, chosen
 
 
-def buffer_for(spec: TaskSpec, num_envs: int | None = None, extra_names: Sequence[str] = ()) -> SegmentBuffer:
-    """A SegmentBuffer set up from a task spec."""
+def buffer_for(spec: TaskSpec, num_envs: int | None = None, extra_names: Sequence[str] = (),
+               device: Any | None = None) -> SegmentBuffer:
+    """A SegmentBuffer set up from a task spec (records on ``device``; None = where the state is)."""
     return SegmentBuffer(capture_names(spec) + list(extra_names), num_envs or spec.sim.num_envs,
                          spec.prompt.segment_length, dt=spec.sim.policy_dt, pool_size=spec.prompt.pool_size,
-                         seed=spec.sim.seed, meta={"task": spec.task.name})
+                         seed=spec.sim.seed, meta={"task": spec.task.name}, device=device)

@@ -86,7 +86,7 @@ def load_policy(run: RunDir, checkpoint: str | int = "latest", *, num_envs: int 
     base = spec if spec is not None else run_spec(run, overrides)
     espec = eval_spec(base, num_envs, command, randomize)
     torch.set_num_threads(espec.train.torch_threads)
-    env = TaskEnv(espec, device="cpu", obs_noise=False)
+    env = TaskEnv(espec, obs_noise=False)
     try:
         vecenv = LappVecEnv(env, None, device="cpu")
         with contextlib.redirect_stdout(io.StringIO()):  # rsl_rl prints the networks; stdout stays ours

@@ -2,7 +2,8 @@
 
 One function serves both sides: training (pair files, arrays (P, 2, T, *shape)) and inference (live state,
 (num_envs, *shape), or history windows (num_envs, L, *shape)).  Only the trailing ``*shape`` of each
-variable is flattened, so any leading axes pass through.  Works on numpy arrays and torch tensors alike.
+variable is flattened, so any leading axes pass through.  Works on numpy arrays and torch tensors alike;
+tensors stay on their device (nothing is copied to the host).
 
 Order of the features: the ``state.predictor`` variables (each restricted to ``predictor_components``
 where given), then the policy observation terms (scaled, never noised) if ``predictor_include_obs``, then
@@ -97,7 +98,7 @@ class FeatureLayout:
                                  f"expected {var.shape}")
             x = x.reshape(*x.shape[:x.ndim - nd], var.size)
             if e.components is not None:
-                x = x[..., list(e.components)]
+                x = _pick(x, e.components)
             parts.append(x * e.scale if e.scale != 1.0 else x)
         return _concat(parts)
 
@@ -109,6 +110,23 @@ class FeatureLayout:
     def from_json(cls, data: Sequence[Mapping[str, Any]]) -> FeatureLayout:
         return cls(tuple(FeatureEntry(d["name"], None if d["components"] is None else tuple(d["components"]),
                                       float(d["scale"])) for d in data))
+
+
+_INDEX: dict[tuple[tuple[int, ...], Any], Any] = {}  # (components, device) -> index tensor on that device
+
+
+def _pick(x: Any, components: tuple[int, ...]) -> Any:
+    """``x[..., components]``; for a tensor with an index tensor kept on its device, so a live step does not
+    build the index on the host and copy it over every time."""
+    if not hasattr(x, "detach"):
+        return x[..., list(components)]
+    import torch
+
+    key = (components, x.device)
+    index = _INDEX.get(key)
+    if index is None:
+        index = _INDEX[key] = torch.tensor(components, dtype=torch.long, device=x.device)
+    return x.index_select(-1, index)
 
 
 def _concat(parts: list[Any]) -> Any:

@@ -60,7 +60,7 @@ class Trainer:
         torch.manual_seed(spec.sim.seed)
         random.seed(spec.sim.seed)
         self.device = spec.train.device
-        self.env = TaskEnv(spec, device=self.device)
+        self.env = TaskEnv(spec)  # on the backend's device; the VecEnv moves tensors to the PPO device
         self.pref_enabled = spec.preference.enabled
         self.pref_listener: PreferenceListener | None = None
         self.buffer = None

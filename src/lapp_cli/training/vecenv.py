@@ -1,4 +1,8 @@
-"""rsl_rl's VecEnv over a TaskEnv, adding beta * r_p to the env reward when a preference reward is set."""
+"""rsl_rl's VecEnv over a TaskEnv, adding beta * r_p to the env reward when a preference reward is set.
+
+The env computes on its backend's device (``env.device``); ``device`` is where PPO runs.  Observations,
+rewards and dones move from the one to the other here, once per step, and only when the two differ.
+"""
 
 from __future__ import annotations
 
@@ -28,15 +32,21 @@ class LappVecEnv(VecEnv):
         self.num_actions = env.num_actions
         self.max_episode_length = env.max_episode_length
         self.episode_length_buf = env.episode_length
-        self.device = device
+        self.device = device  # rsl_rl reads the name
+        self._ppo_device = torch.device(device)
         self.cfg: dict[str, Any] = {"task": env.spec.task.name}
         self.reward_scale = env.spec.ppo.reward_scale
-        self.last_env_reward = torch.zeros(self.num_envs)
-        self.last_pref_reward = torch.zeros(self.num_envs)
+        # on the env's device: the rewards of a step are kept where the env computed them
+        self.last_env_reward = torch.zeros(self.num_envs, device=env.device)
+        self.last_pref_reward = torch.zeros(self.num_envs, device=env.device)
 
     def _obs(self, obs: torch.Tensor, critic: torch.Tensor) -> TensorDict:
-        return TensorDict({"policy": obs.to(self.device), "critic": critic.to(self.device)},
+        return TensorDict({"policy": self._to_ppo(obs), "critic": self._to_ppo(critic)},
                           batch_size=[self.num_envs], device=self.device)
+
+    def _to_ppo(self, x: torch.Tensor) -> torch.Tensor:
+        """The env -> PPO device move, the one crossing per step (nothing when they are the same device)."""
+        return x if x.device == self._ppo_device else x.to(self._ppo_device)
 
     def get_observations(self) -> TensorDict:
         return self._obs(*self.env.observations())
@@ -47,11 +57,11 @@ class LappVecEnv(VecEnv):
         log = dict(out.log)
         self.last_env_reward = reward
         if self.preference is not None:
-            r_p = self.preference.last_reward()
+            r_p = self.preference.last_reward().to(reward.device)
             self.last_pref_reward = r_p
             reward = reward + self.preference.beta * r_p
             log["/reward/preference_step_mean"] = r_p.mean()
         log["/reward/env_step_mean"] = out.reward.mean()
-        extras = {"time_outs": out.time_outs.to(self.device), "log": log}
+        extras = {"time_outs": self._to_ppo(out.time_outs), "log": log}
         reward = reward * self.reward_scale if self.reward_scale != 1.0 else reward
-        return (self._obs(out.obs, out.critic_obs), reward.to(self.device), out.dones.to(self.device), extras)
+        return (self._obs(out.obs, out.critic_obs), self._to_ppo(reward), self._to_ppo(out.dones), extras)
