@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from lapp_cli import __version__
-from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.errors import SpecError, error_line
 
 app = typer.Typer(
     name="lapp",
@@ -227,7 +227,7 @@ def label(
     except LabellerError as exc:  # a missing or rejected key, an unknown model: fix a setting, no retry helps
         raise SpecError(getattr(spec, "_source", None), exc.key, str(exc)) from None
     except LabellingFailed as exc:
-        _error_line(str(exc))
+        error_line(str(exc))
         raise typer.Exit(1) from None
     if batch.budget_hit and spec.llm.on_budget == "stop":
         raise typer.Exit(3)
@@ -270,13 +270,6 @@ def _write_or_fail(write, path: Path, what: str) -> None:
         write()
     except OSError as exc:
         raise SpecError(path, "--out", f"cannot write {what} ({exc.strerror or type(exc).__name__})") from None
-
-
-def _error_line(message: str) -> None:
-    """One plain-text error line on stderr (never rich markup: messages hold paths)."""
-    from rich.text import Text
-
-    _console(stderr=True).print(Text("error", style="red") + Text(f": {message}"), soft_wrap=True)
 
 
 def _toml_value(value: object) -> str:
@@ -375,13 +368,9 @@ def export(
 
 
 def print_error(exc: SpecError) -> None:
-    """One line per problem on stderr.  The text is printed as plain text, never as rich markup: paths and
-    messages may contain brackets ("[/x]", "[state]")."""
-    from rich.text import Text
-
-    console = _console(stderr=True)
+    """One plain-text line per problem on stderr."""
     for line in exc.lines():
-        console.print(Text("error", style="red") + Text(f": {line}"), soft_wrap=True)
+        error_line(line)
 
 
 def main() -> None:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 from lapp_cli.evaluation import metrics as eval_metrics
 from lapp_cli.evaluation.policy import default_command, run_spec
 from lapp_cli.io import check_writable
-from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.errors import SpecError, error_line
 from lapp_cli.training.rundir import RunDir
 
 if TYPE_CHECKING:
@@ -34,13 +34,6 @@ def _command_used(spec: TaskSpec, command: float | None) -> float | None:
     if not spec.sim.commands.enabled:
         return None
     return default_command(spec) if command is None else float(command)
-
-
-def _error(exc: Exception) -> None:
-    from rich.console import Console
-    from rich.text import Text
-
-    Console(stderr=True, highlight=False).print(Text("error", style="red") + Text(f": {exc}"), soft_wrap=True)
 
 
 def _short(run: RunDir) -> str:
@@ -186,7 +179,7 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
     try:
         gl = select_gl()  # before MuJoCo is imported
     except RenderError as exc:
-        _error(exc)
+        error_line(str(exc))
         return 1
 
     import torch
@@ -202,7 +195,7 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
         try:
             camera = TrackingRenderer(lp.env.backend, width=width, height=height)
         except RenderError as exc:
-            _error(exc)
+            error_line(str(exc))
             return 1
         with camera:
             sink, note = open_sink(video, frames, rate)

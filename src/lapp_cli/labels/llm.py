@@ -45,7 +45,7 @@ from lapp_cli.labels.cost import Budget, Pricing, Verdict
 from lapp_cli.labels.parse import ReplyError, parse_reply
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import Prompt, PromptBuilder, count_tokens, import_litellm
-from lapp_cli.spec.models import TaskSpec
+from lapp_cli.spec.models import LlmSpec, TaskSpec
 
 RETRY_STATUS = {408, 409, 429}
 FATAL_STATUS = {401, 402, 403, 404}
@@ -57,6 +57,18 @@ class BudgetExceeded(RuntimeError):
     def __init__(self, message: str, batch: LabelBatch) -> None:
         super().__init__(message)
         self.batch = batch
+
+
+def read_api_key(llm: LlmSpec) -> str | None:
+    """The key from the variable ``llm.api_key_env`` names (None: litellm reads the provider's default
+    variable, e.g. OPENAI_API_KEY); LabellerError when that variable is unset."""
+    name = llm.api_key_env
+    if name is None:
+        return None
+    key = os.environ.get(name)
+    if not key:
+        raise LabellerError(f"environment variable {name} (llm.api_key_env) is not set", "llm.api_key_env")
+    return key
 
 
 class _Refused(Exception):
@@ -186,13 +198,7 @@ class LitellmLabeller:
         return self.budget.spent
 
     def _api_key(self) -> str | None:
-        name = self.llm.api_key_env
-        if name is None:
-            return None  # litellm reads the provider's default variable (e.g. OPENAI_API_KEY)
-        key = os.environ.get(name)
-        if not key:
-            raise LabellerError(f"environment variable {name} (llm.api_key_env) is not set", "llm.api_key_env")
-        return key
+        return read_api_key(self.llm)
 
     # --- public --------------------------------------------------------------------------------
 

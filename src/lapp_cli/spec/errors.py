@@ -41,3 +41,13 @@ class SpecError(Exception):
 
     def lines(self) -> list[str]:
         return [str(p) for p in self.problems]
+
+
+def error_line(message: str, console: object | None = None) -> None:
+    """Print ``error: message`` as plain text (never rich markup: messages hold paths such as "runs[/b]"),
+    on ``console`` or else on stderr."""
+    from rich.console import Console
+    from rich.text import Text
+
+    out = console if isinstance(console, Console) else Console(stderr=True, highlight=False)
+    out.print(Text("error", style="red") + Text(f": {message}"), soft_wrap=True)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import random
 import time
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -73,8 +72,9 @@ class Checkpointer:
         iteration = int(meta["iteration"]) - 1
         self._restore_state(load_tensors(checkpoint / "trainer.pt", "trainer state"), checkpoint / "trainer.pt",
                             schedule)
-        dataset = _read_pairs(checkpoint / "dataset.npz") if (checkpoint / "dataset.npz").is_file() else None
-        pending = _read_pairs(checkpoint / "pending.npz") if (checkpoint / "pending.npz").is_file() else None
+        # PairSet.load refuses a damaged file itself with one line naming it (PairsFileError, a SpecError)
+        dataset = PairSet.load(checkpoint / "dataset.npz") if (checkpoint / "dataset.npz").is_file() else None
+        pending = PairSet.load(checkpoint / "pending.npz") if (checkpoint / "pending.npz").is_file() else None
         model = (PreferenceReward.load(checkpoint / "predictor")
                  if schedule.listener is not None and (checkpoint / "predictor").is_dir() else None)
         schedule.load_pairs(dataset, pending, model)
@@ -90,12 +90,3 @@ class Checkpointer:
             raise SpecError(path, None, f"damaged trainer state: no {str(exc.args[0])[:40]!r}") from None
         except (TypeError, ValueError, RuntimeError, OverflowError) as exc:
             raise SpecError(path, None, f"damaged trainer state ({type(exc).__name__}: {str(exc)[:80]})") from None
-
-
-def _read_pairs(path: Path) -> PairSet:
-    """A checkpoint's pairs file; a damaged one is a SpecError naming it."""
-    try:
-        return PairSet.load(path)
-    except (ValueError, OSError, EOFError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as exc:
-        message = str(exc).removeprefix(f"{path}: ").splitlines()[0] if str(exc) else type(exc).__name__
-        raise SpecError(path, None, f"cannot read the pairs file: {message[:200]}") from None

@@ -11,10 +11,10 @@ import shutil
 from pathlib import Path
 
 from rich.console import Console
-from rich.text import Text
 
 from lapp_cli.io import check_writable
 from lapp_cli.spec import SpecError, dumps_toml, find_file, load_task
+from lapp_cli.spec.errors import error_line
 from lapp_cli.spec.models import TaskSpec
 from lapp_cli.training.rundir import RunDir, read_meta
 
@@ -49,18 +49,18 @@ def _find_resumed(task: str | None, resume: str, overrides: list[str]) -> tuple[
 def check_labeller_ready(spec: TaskSpec) -> None:
     """What an LLM labeller needs and can be checked offline, before any rollout: the key variable is set
     and no setting lost its credential to redaction (a resumed run's api_base)."""
-    import os
-
-    from lapp_cli.labels import is_llm
+    from lapp_cli.labels import LabellerError, is_llm
     from lapp_cli.spec.loader import check_sendable
 
     if not spec.preference.enabled or not is_llm(spec.llm.labeller):
         return
     check_sendable(spec)
-    name = spec.llm.api_key_env
-    if name is not None and not os.environ.get(name):
-        raise SpecError(getattr(spec, "_source", None), "llm.api_key_env",
-                        f"environment variable {name} is not set (export it before training)")
+    from lapp_cli.labels.llm import read_api_key
+
+    try:
+        read_api_key(spec.llm)  # the key itself stays where it is: only whether it is there matters here
+    except LabellerError as exc:
+        raise SpecError(getattr(spec, "_source", None), exc.key, str(exc)) from None
 
 
 def run_training(task: str | None, overrides: list[str], resume: str | None, console: Console) -> int:
@@ -105,12 +105,12 @@ def _train(spec: TaskSpec, run: RunDir, checkpoint: Path | None, console: Consol
             _say(console, f"stopped; checkpoint written. Continue with: lapp train --resume {run.path}")
             return 130
         except LabellingFailed as exc:
-            console.print(Text("error", style="red") + Text(f": {exc}"), soft_wrap=True)
+            error_line(str(exc), console)
             _say(console, f"checkpoint written: {exc.checkpoint}. Fix the labeller, then continue with: "
                  f"lapp train --resume {run.path}")
             return 1
         except (TrainingError, LabellerError) as exc:
-            console.print(Text("error", style="red") + Text(f": {exc}"), soft_wrap=True)
+            error_line(str(exc), console)
             _say(console, f"the run directory keeps what was done: {run.path}")
             return 1
     _say(console, f"done: {final}")
