@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from lapp_cli.spec import SpecError, load_task, resolved_dict
-from lapp_cli.spec.loader import check_sendable, dumps_toml, parse_override
+from lapp_cli.spec.loader import dumps_toml, parse_override
+from lapp_cli.spec.secrets import check_sendable
 
 from .conftest import LAPP, TASKS
 

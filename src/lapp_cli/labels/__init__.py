@@ -66,7 +66,7 @@ def make_labeller(spec: TaskSpec, spent_usd: float = 0.0) -> Labeller:
         entry, arg = found
         return entry.fn(spec, arg)
     from lapp_cli.labels.llm import LitellmLabeller
-    from lapp_cli.spec.loader import check_sendable
+    from lapp_cli.spec.secrets import check_sendable
 
     check_sendable(spec)  # a resumed run's api_base lost its credentials to redaction: ask, never send it
     return LitellmLabeller(spec, spent_usd=spent_usd)

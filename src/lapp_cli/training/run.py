@@ -50,7 +50,7 @@ def check_labeller_ready(spec: TaskSpec) -> None:
     """What an LLM labeller needs and can be checked offline, before any rollout: the key variable is set
     and no setting lost its credential to redaction (a resumed run's api_base)."""
     from lapp_cli.labels import LabellerError, is_llm
-    from lapp_cli.spec.loader import check_sendable
+    from lapp_cli.spec.secrets import check_sendable
 
     if not spec.preference.enabled or not is_llm(spec.llm.labeller):
         return
