@@ -1,10 +1,11 @@
 """What every backend shares, so the named state means the same thing on each simulator.
 
-* ``BackendCore``: the constants, the named state, commands, pushes and the one named-state fill from a
-  ``RawReadout`` (what a backend reads from its simulator).  The readout and the fill are numpy: they meet
-  the CPU simulators' arrays, and ``state`` wraps those arrays without copies.
+* ``BackendCore``: the constants, the named state (allocated from the robot family's schema), commands,
+  pushes and the named-state fills: the legged family's from a ``RawReadout``, the articulated family's
+  (any fixed-base robot) from a ``JointReadout`` by each entry's declared ``source``.  Readouts and fills are
+  numpy: they meet the CPU simulators' arrays, and ``state`` wraps those arrays without copies.
 * The bookkeeping (episode history, touch-downs, terminations, time-outs) is torch on the backend's
-  ``device``, working on ``state`` in place.
+  ``device``, working on ``state`` in place; each history entry is kept where the family has it.
 * Spawns are drawn in numpy from the per-env random streams, the same draws on every backend.
 """
 
@@ -17,7 +18,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 from lapp_backends.base import StepResult
+from lapp_backends.robots import default_joint_angles
 from lapp_backends.rotations import from_pitch, gravity_in_body, rotate_inverse, rpy
+
+from lapp_cli.spec.models import TERMINATION_READS
 
 if TYPE_CHECKING:
     from lapp_backends.robots import Robot
@@ -49,22 +53,27 @@ def update_feet_air(state: dict[str, Tensor], last_contact: Tensor, dt: float) -
 def update_previous_step_entries(state: dict[str, Tensor], last_joint_vel: Tensor, last_contact: Tensor,
                                  dt: float) -> None:
     """joint_acc, touch-downs / air times and base_height_max: the entries that need the previous step."""
-    torch.sub(state["joint_vel"], last_joint_vel, out=state["joint_acc"])
-    state["joint_acc"].div_(dt)
-    update_feet_air(state, last_contact, dt)
-    torch.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
+    if "joint_acc" in state:
+        torch.sub(state["joint_vel"], last_joint_vel, out=state["joint_acc"])
+        state["joint_acc"].div_(dt)
+    if "feet_contacts" in state:
+        update_feet_air(state, last_contact, dt)
+    if "base_height_max" in state:
+        torch.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
 
 
 def terminated(termination: TerminationSpec, state: dict[str, Tensor]) -> Tensor:
-    """Bool (num_envs,): the task's termination conditions on the named state."""
-    out = torch.zeros_like(state["base_contact"][:, 0], dtype=torch.bool)
-    if termination.base_contact:
+    """Bool (num_envs,): the task's termination conditions on the named state; a condition applies where
+    the robot's family has the entry it reads (the task loader rejects one set where it has not)."""
+    out = torch.zeros_like(state["actions"][:, 0], dtype=torch.bool)
+    have = {name for name, needs in TERMINATION_READS.items() if needs in state}
+    if termination.base_contact and "base_contact" in have:
         out |= state["base_contact"][:, 0] > 0
-    if termination.max_roll is not None:
+    if termination.max_roll is not None and "max_roll" in have:
         out |= state["base_rpy"][:, 0].abs() > termination.max_roll
-    if termination.max_pitch is not None:
+    if termination.max_pitch is not None and "max_pitch" in have:
         out |= state["base_rpy"][:, 1].abs() > termination.max_pitch
-    if termination.min_base_height is not None:
+    if termination.min_base_height is not None and "min_base_height" in have:
         out |= state["base_height"][:, 0] < termination.min_base_height
     return out
 
@@ -108,34 +117,51 @@ def draw_spawn(sim: SimSpec, terrain: Terrain, streams: EnvStreams, rows: np.nda
         height = np.where(air, lo + (hi - lo) * u[:, 1], height)
         lo, hi = rand.air_start_pitch
         quat = np.where(air[:, None], from_pitch(lo + (hi - lo) * u[:, 2]), quat)
-    lo, hi = init.joint_pos_scale
-    joints = np.clip(default_pose * st.uniform(rows, lo, hi, len(default_pose)), joint_lo, joint_hi)
+    joints = draw_joints(sim, streams, rows, default_pose, joint_lo, joint_hi)
     base_vel = np.zeros((n, 6))
     if init.base_vel > 0:
         base_vel = st.uniform(rows, -init.base_vel, init.base_vel, 6)
     return Spawn(np.column_stack([xy, ground + height]), quat, joints, base_vel)
 
 
+def draw_joints(sim: SimSpec, streams: EnvStreams, rows: np.ndarray, default_pose: np.ndarray,
+                joint_lo: np.ndarray, joint_hi: np.ndarray) -> np.ndarray:
+    """Fresh-episode joint angles (n, joints): the default pose times U(joint_pos_scale), inside the limits."""
+    lo, hi = sim.init.joint_pos_scale
+    return np.clip(default_pose * streams.uniform(rows, lo, hi, len(default_pose)), joint_lo, joint_hi)
+
+
 def start_episodes(state: dict[str, Tensor], rows: Tensor, last_joint_vel: Tensor, last_contact: Tensor) -> None:
     """Clear the history entries of freshly reset envs (after their state was read); ``rows`` on the device."""
     for name in ("actions", "last_actions", "joint_acc", "feet_air_time", "feet_last_air_time",
                  "feet_touchdown", "time"):
-        state[name][rows] = 0.0
-    state["last_base_rpy"][rows] = state["base_rpy"][rows]
-    state["last_projected_gravity"][rows] = state["projected_gravity"][rows]
-    state["base_height_max"][rows] = state["base_height"][rows]
-    last_joint_vel[rows] = state["joint_vel"][rows]
-    last_contact[rows] = state["feet_contacts"][rows] > 0
+        if name in state:
+            state[name][rows] = 0.0
+    for name, source in PREVIOUS_STEP.items():
+        if name in state:
+            state[name][rows] = state[source][rows]
+    if "base_height_max" in state:
+        state["base_height_max"][rows] = state["base_height"][rows]
+    if "joint_vel" in state:
+        last_joint_vel[rows] = state["joint_vel"][rows]
+    if "feet_contacts" in state:
+        last_contact[rows] = state["feet_contacts"][rows] > 0
+
+
+PREVIOUS_STEP = {"last_base_rpy": "base_rpy", "last_projected_gravity": "projected_gravity"}  # entry: source
 
 
 def begin_step(state: dict[str, Tensor], actions: Tensor, control: ControlSpec, last_joint_vel: Tensor) -> None:
     """Store this step's actions (clipped) and keep the previous step's entries."""
     a = torch.as_tensor(actions).to(device=state["actions"].device, dtype=torch.float32)
-    state["last_actions"].copy_(state["actions"])
+    if "last_actions" in state:
+        state["last_actions"].copy_(state["actions"])
     torch.clamp(a, -control.clip_actions, control.clip_actions, out=state["actions"])
-    state["last_base_rpy"].copy_(state["base_rpy"])
-    state["last_projected_gravity"].copy_(state["projected_gravity"])
-    last_joint_vel.copy_(state["joint_vel"])
+    for name, source in PREVIOUS_STEP.items():
+        if name in state:
+            state[name].copy_(state[source])
+    if "joint_vel" in state:
+        last_joint_vel.copy_(state["joint_vel"])
 
 
 def finish_step(state: dict[str, Tensor], failed: Tensor, termination: TerminationSpec, episode_step: Tensor,
@@ -169,18 +195,10 @@ def norm3(v: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("...i,...i->...", v, v))
 
 
-def default_pose(robot: Robot, groups: dict[str, float]) -> np.ndarray:
-    """Default joint angles from the spec's groups (hip_left/right, thigh_front/rear, calf)."""
-    out = []
-    for joint in robot.joint_names:
-        leg, part = joint[:2], joint.split("_")[1]
-        if part == "hip":
-            out.append(groups["hip_left"] if leg[1] == "L" else groups["hip_right"])
-        elif part == "thigh":
-            out.append(groups["thigh_front"] if leg[0] == "F" else groups["thigh_rear"])
-        else:
-            out.append(groups["calf"])
-    return np.array(out)
+def default_pose(robot: Robot, overrides: dict[str, float]) -> np.ndarray:
+    """Default joint angles in action order: the robot's, with the spec's group or joint overrides."""
+    pose = default_joint_angles(robot, overrides)
+    return np.array([pose[j] for j in robot.joint_names])
 
 
 @dataclass
@@ -206,11 +224,23 @@ class RawReadout:
     collision_member: np.ndarray | None = None  # (m, bodies): which body each force belongs to (None: its own)
 
 
+@dataclass
+class JointReadout:
+    """What a backend reads for a robot of the articulated fill (a fixed base): joints, sites and entities."""
+
+    q: np.ndarray  # (n, joints)
+    qd: np.ndarray  # (n, joints)
+    torques: np.ndarray  # (n, joints)
+    sites: dict[str, np.ndarray]  # site name -> (n, 3) world position
+    entities: dict[str, np.ndarray]  # entity name -> (n, 3) world position
+
+
 class BackendCore:
-    """What every Go2-family backend does the same way: constants, named state, commands, pushes, bookkeeping.
+    """What every backend does the same way: constants, named state, commands, pushes, bookkeeping, fills.
 
     A subclass calls ``_require_cpu`` and ``_setup_core`` in its constructor, then ``_setup_state``; reads its
-    simulator into a ``RawReadout`` and calls ``_fill``; applies the kicks ``_push_kicks`` draws.
+    simulator into a ``RawReadout`` (legged family) or a ``JointReadout`` (articulated) and calls ``_fill``
+    or ``_fill_joints``; applies the kicks ``_push_kicks`` draws.
     """
 
     device = "cpu"  # the CPU backends' named state: float32 tensors wrapping the numpy arrays (no copies)
@@ -228,7 +258,10 @@ class BackendCore:
         from lapp_backends.streams import EnvStreams
         from lapp_backends.terrain import build_terrain
 
+        from lapp_cli.state import schema_for
+
         self.sim, self.robot = sim, robot
+        self.family = schema_for(sim.robot)
         self.terrain = build_terrain(sim.terrain, seed=sim.seed)
         self.num_envs = sim.num_envs
         self.num_actions = len(robot.joint_names)
@@ -244,6 +277,7 @@ class BackendCore:
         self._soft_lo = mid - sim.control.soft_joint_limit * half
         self._soft_hi = mid + sim.control.soft_joint_limit * half
         self._foot_radius = np.array([robot.foot_radius(f) for f in robot.feet])
+        self._entity_range = {name: self._range(name, e.low, e.high) for name, e in self.family.entities.items()}
         self._resample_steps = max(1, round(sim.commands.resample_s / self.dt))
         push = sim.randomization.push_interval_s
         self._push_steps = max(1, round(push / self.dt)) if push else 0
@@ -251,11 +285,9 @@ class BackendCore:
     def _setup_state(self) -> None:
         """The named state as numpy arrays the simulator readout fills (``_np``) and the torch tensors on
         ``device`` that share their memory (``state``); the bookkeeping works on the tensors."""
-        from lapp_cli.state import STATE_VARIABLES
-
         n, dev = self.num_envs, self.device
         self._np: dict[str, np.ndarray] = {
-            name: np.zeros((n, *var.shape), dtype=np.float32) for name, var in STATE_VARIABLES.items()}
+            name: np.zeros((n, *var.shape), dtype=np.float32) for name, var in self.family.items()}
         self.state = {k: torch.from_numpy(v) for k, v in self._np.items()}
         self.episode_step = torch.zeros(n, dtype=torch.int64, device=dev)
         self._last_joint_vel = torch.zeros((n, self.num_actions), dtype=torch.float32, device=dev)
@@ -309,6 +341,8 @@ class BackendCore:
     def _sample_commands(self, rows: Tensor) -> None:
         """Fresh velocity commands for ``rows`` (on the device), each env from its own random stream."""
         c = self.sim.commands
+        if "command" not in self.state:  # a family without a velocity command
+            return
         cmd = self.state["command"]
         if not c.enabled:
             cmd[rows] = 0.0
@@ -317,7 +351,41 @@ class BackendCore:
         hi = np.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
         cmd[rows] = torch.from_numpy(self._streams.uniform(rows.cpu().numpy(), lo, hi, 3)).to(cmd)
 
-    # ------------------------------------------------------------------ the named-state fill
+    def _range(self, entity: str, low: tuple[float, ...], high: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        given = self.sim.entities.get(entity)
+        lo, hi = (given.low, given.high) if given is not None else (low, high)
+        return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+
+    def _draw_entities(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """Fresh-episode world positions (n, 3) of the family's entities (goals), each env from its stream."""
+        return {name: self._streams.uniform(rows, lo, hi, 3) for name, (lo, hi) in self._entity_range.items()}
+
+    # ------------------------------------------------------------------ the named-state fills
+    def _fill_joints(self, rows: np.ndarray | slice, raw: JointReadout) -> None:
+        """The articulated fill: each entry from the readout array its ``source`` names (see lapp_cli.state)."""
+        s, q = self._np, raw.q
+        for name, var in self.family.items():
+            src = var.source
+            if src in ("", "step"):  # actions, last_actions, joint_acc, time: the step bookkeeping keeps them
+                continue
+            if src == "joint_pos":
+                s[name][rows] = q
+            elif src == "joint_vel":
+                s[name][rows] = raw.qd
+            elif src == "joint_pos_rel":
+                s[name][rows] = q - self.default_joint_pos
+            elif src == "torques":
+                s[name][rows] = raw.torques
+            elif src == "joint_limit_violation":
+                s[name][rows] = np.maximum(self._soft_lo - q, 0.0) + np.maximum(q - self._soft_hi, 0.0)
+            elif src == "site_pos":
+                s[name][rows] = raw.sites[var.target]
+            elif src == "entity_pos":
+                s[name][rows] = raw.entities[var.target]
+            elif src == "site_to_entity":  # target = "site>entity": the vector from the site to the entity
+                site, _, entity = var.target.partition(">")
+                s[name][rows] = raw.entities[entity] - raw.sites[site]
+
     def _fill(self, rows: np.ndarray | slice, raw: RawReadout) -> None:
         """Instantaneous entries of the state for ``rows`` from the simulator's raw readout."""
         s, quat, pos = self._np, raw.base_quat, raw.base_pos

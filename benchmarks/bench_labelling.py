@@ -26,7 +26,9 @@ from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import PromptBuilder, Style, count_tokens
 from lapp_cli.spec import TaskSpec, load_task
-from lapp_cli.state import describe
+from lapp_cli.state import schema_for
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 ROOT = Path(__file__).resolve().parents[1]
 PAIRS, T, DT, LATENCY = 100, 24, 0.02, 0.5
@@ -38,7 +40,7 @@ def walking_pairs(spec: TaskSpec, n: int, seed: int = 0) -> PairSet:
     segs: dict[str, np.ndarray] = {}
     names = [v.name for v in spec.state.llm] + ["projected_gravity", "feet_slip_speed"]
     for name in names:
-        shape = describe(name).shape
+        shape = GO2_STATE.describe(name).shape
         x = np.zeros((n, 2, T, *shape))
         if name == "command":
             x[..., 0] = np.round(rng.uniform(0, 2.2, (n, 2, 1)), 1)

@@ -24,7 +24,9 @@ from lapp_backends.common import default_pose
 from lapp_backends.robots import load_robot
 
 from lapp_cli.spec.models import SimSpec
-from lapp_cli.state import STATE_VARIABLES
+from lapp_cli.state import schema_for
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 torch.set_num_threads(1)
 STILL_START = {"joint_pos_scale": (1.0, 1.0), "base_vel": 0.0}  # exactly the default pose, at rest
@@ -207,8 +209,8 @@ def test_every_named_state_entry_has_its_documented_shape(make: Callable[..., An
     backend = make(SimSpec(num_envs=5))
     for _ in range(3):
         backend.step(torch.randn(5, 12) * 0.3)
-    assert set(backend.state) == set(STATE_VARIABLES)
-    for name, var in STATE_VARIABLES.items():
+    assert set(backend.state) == set(GO2_STATE)
+    for name, var in GO2_STATE.items():
         tensor = backend.state[name]
         assert tensor.shape == (5, *var.shape), name
         assert tensor.dtype == torch.float32 and tensor.device.type == "cpu", name
@@ -288,14 +290,14 @@ def test_resetting_some_envs_leaves_the_others_bit_identical(make: Callable[...,
         a.reset(ra.dones)
         b.reset(rb.dones)
     others = [0, 2, 3, 5]
-    for name in STATE_VARIABLES:
+    for name in GO2_STATE:
         assert torch.equal(a.state[name][others], b.state[name][others]), name
     assert not torch.equal(a.state["base_pos"][[1, 4]], b.state["base_pos"][[1, 4]])
 
 
 def test_the_same_seed_gives_the_same_episodes(make: Callable[..., Any]) -> None:
     a, b = make(_random_spec(3)), make(_random_spec(3))
-    for name in STATE_VARIABLES:
+    for name in GO2_STATE:
         assert torch.equal(a.state[name], b.state[name]), name
     other = make(_random_spec(3).model_copy(update={"seed": 4}))
     assert not torch.equal(a.state["command"], other.state["command"])

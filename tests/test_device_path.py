@@ -164,7 +164,7 @@ def test_observation_noise_draws_are_unchanged_on_the_cpu() -> None:
     env = make_env("cpu")
     try:
         reference = ObservationBuilder(env.spec.observation.policy,
-                                       torch.Generator().manual_seed(env.spec.sim.seed + 7))
+                                       torch.Generator().manual_seed(env.spec.sim.seed + 7), schema=env.schema)
         assert reference.has_noise
         torch.testing.assert_close(env.observations()[0], reference(env.state, noise=True), rtol=0, atol=0)
         for _ in range(3):

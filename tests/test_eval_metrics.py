@@ -19,6 +19,7 @@ from lapp_cli.evaluation.policy import eval_spec
 from lapp_cli.evaluation.render import GifSink, Mp4Sink, PngSink
 from lapp_cli.metrics import METRICS
 from lapp_cli.spec import SpecError, load_task
+from lapp_cli.state import schema_for
 
 from .conftest import TASKS
 
@@ -165,7 +166,8 @@ def test_backflip_success_rule(backflip) -> None:
 
 
 def test_recorder_keeps_each_envs_first_episode_as_the_step_produced_it() -> None:
-    rec = EpisodeRecorder(["base_height", "feet_contacts"], num_envs=3, max_steps=5)
+    rec = EpisodeRecorder(["base_height", "feet_contacts"], num_envs=3, max_steps=5,
+                          schema=schema_for("go2"))
     done_at = {0: 2, 1: 3}  # env 2 never finishes: cut at max_steps
     for t in range(8):
         state = {"base_height": torch.full((3, 1), float(t)), "feet_contacts": torch.full((3, 4), float(t % 2))}

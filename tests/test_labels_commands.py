@@ -13,7 +13,9 @@ from lapp_cli.labels.commands import labelling_schedule, run_label, run_label_dr
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.spec import load_task
-from lapp_cli.state import describe
+from lapp_cli.state import schema_for
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 TASKS = Path(__file__).resolve().parents[1] / "tasks"
 NAMES = ("command", "base_lin_vel", "base_ang_vel", "base_height", "base_rpy", "feet_contacts",
@@ -22,7 +24,7 @@ NAMES = ("command", "base_lin_vel", "base_ang_vel", "base_height", "base_rpy", "
 
 def saved_pairs(path: Path, n: int = 12) -> Path:
     rng = np.random.default_rng(0)
-    segs = {name: rng.normal(0, 0.3, (n, 2, 24, *describe(name).shape)) for name in NAMES}
+    segs = {name: rng.normal(0, 0.3, (n, 2, 24, *GO2_STATE.describe(name).shape)) for name in NAMES}
     segs["projected_gravity"][..., 2] = -1.0
     return PairSet.new(segs, meta={"dt": 0.02, "task": "plane"}).save(path)
 

@@ -17,7 +17,9 @@ from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import count_tokens
 from lapp_cli.spec import TaskSpec, load_task
-from lapp_cli.state import describe
+from lapp_cli.state import schema_for
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 TASKS = Path(__file__).resolve().parents[1] / "tasks"
 KEY_ENV = "LAPP_TEST_LLM_KEY"
@@ -28,7 +30,7 @@ NAMES = ("command", "base_lin_vel", "base_ang_vel", "base_height", "base_rpy", "
 
 def random_pairs(n: int, seed: int = 0) -> PairSet:
     rng = np.random.default_rng(seed)
-    segs = {name: rng.normal(0, 0.3, (n, 2, 24, *describe(name).shape)) for name in NAMES}
+    segs = {name: rng.normal(0, 0.3, (n, 2, 24, *GO2_STATE.describe(name).shape)) for name in NAMES}
     segs["feet_contacts"] = (segs["feet_contacts"] > 0).astype(float)
     segs["projected_gravity"][..., 2] = -1.0
     return PairSet.new(segs, pair_id=np.arange(1000 + seed, 1000 + seed + n), meta={"dt": 0.02})

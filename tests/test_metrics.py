@@ -7,7 +7,9 @@ import pytest
 
 from lapp_cli.metrics import METRICS
 from lapp_cli.metrics.library import compute, episode_metric, episode_metrics, unwrapped_pitch
-from lapp_cli.state import STATE_VARIABLES
+from lapp_cli.state import schema_for
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 DT = 0.02
 
@@ -27,8 +29,8 @@ PRONK = repeat([[1, 1, 1, 1]] * 3 + [[0, 0, 0, 0]] * 3, 4)
 
 
 def metric(name: str, dt: float = DT, **arrays_and_params) -> np.ndarray:
-    seg = {k: v for k, v in arrays_and_params.items() if k in STATE_VARIABLES}
-    params = {k: v for k, v in arrays_and_params.items() if k not in STATE_VARIABLES}
+    seg = {k: v for k, v in arrays_and_params.items() if k in GO2_STATE}
+    params = {k: v for k, v in arrays_and_params.items() if k not in GO2_STATE}
     return compute(name, seg, dt, params)
 
 
@@ -159,12 +161,12 @@ def test_body_contact_rates():
 def test_every_metric_is_tested_and_documented():
     assert set(METRICS) == TESTED
     for name, entry in METRICS.items():
-        assert entry.doc and entry.requires and set(entry.requires) <= set(STATE_VARIABLES), name
+        assert entry.doc and entry.requires and set(entry.requires) <= set(GO2_STATE), name
 
 
 def test_batched_equals_one_at_a_time():
     rng = np.random.default_rng(3)
-    seg = {name: rng.normal(size=(5, 24, *STATE_VARIABLES[name].shape)) for name in STATE_VARIABLES}
+    seg = {name: rng.normal(size=(5, 24, *GO2_STATE[name].shape)) for name in GO2_STATE}
     for name in ("feet_contacts", "base_contact", "collisions"):
         seg[name] = (seg[name] > 0).astype(np.float64)
     for name in METRICS:

@@ -13,12 +13,12 @@ from lapp_backends.robots import load_robot
 from lapp_backends.terrain import build_terrain
 
 from lapp_cli.spec.models import SimSpec
-from lapp_cli.state import JOINTS
+from lapp_cli.state import schema_for
 
 
 def test_go2_file_has_the_facts() -> None:
     robot = load_robot("go2")
-    assert robot.joint_names == tuple(f"{j}_joint" for j in JOINTS)
+    assert robot.joint_names == tuple(f"{j}_joint" for j in schema_for("go2")["joint_pos"].labels)
     assert robot.total_mass == pytest.approx(6.921 + 4 * (0.678 + 1.152 + 0.241352))
     limits = [j.torque_limit for j in robot.actuated_joints]
     assert limits == [23.7, 23.7, 45.43] * 4

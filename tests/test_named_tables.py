@@ -12,6 +12,7 @@ import typing
 from pathlib import Path
 
 import pytest
+from lapp_backends.robots import default_joint_angles, load_robot
 from pydantic import BaseModel
 
 from lapp_cli.evaluation import metrics as em
@@ -34,12 +35,19 @@ def problems(path: Path, overrides: list[str] | None = None) -> list[tuple[str |
     return [(p.file, p.key, p.message) for p in err.value.problems]
 
 
+def joint_pose(overrides: dict[str, float]) -> dict[str, float]:
+    """The Go2's joint angles a default_joint_pos table gives (groups or joints over the robot's own pose)."""
+    return default_joint_angles(load_robot("go2"), overrides)
+
+
 def consumer_view(spec: TaskSpec) -> dict[str, typing.Any]:
     """What the consumers read, in the snapshot's shape (tuples as lists, as JSON has them)."""
     rule = em.success_rule(spec)
     rest = json.loads(spec.model_dump_json())
     rest["task"].pop("replace"), rest["task"].pop("extends"), rest.pop("observation"), rest.pop("eval")
     assert rest["task"].pop("plugins") == []  # a field added after the snapshot; no shipped task uses it
+    assert rest["sim"].pop("entities") == {}  # added later too: the legged family has no scene entities
+    rest["sim"]["init"]["default_joint_pos"] = joint_pose(rest["sim"]["init"]["default_joint_pos"])
     rest["teacher"].pop("criteria")
     for key in ("llm", "predictor", "predictor_components"):
         rest["state"].pop(key)
@@ -64,7 +72,10 @@ def consumer_view(spec: TaskSpec) -> dict[str, typing.Any]:
 
 @pytest.mark.parametrize("name", sorted(SNAPSHOT))
 def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
-    assert consumer_view(load_task(TASKS / f"{name}.toml")) == SNAPSHOT[name]
+    old = json.loads(json.dumps(SNAPSHOT[name]))
+    init = old["rest"]["sim"]["init"]  # the snapshot's pose is by the joint groups the spec then required
+    init["default_joint_pos"] = joint_pose(init["default_joint_pos"])
+    assert consumer_view(load_task(TASKS / f"{name}.toml")) == old
 
 
 def test_shipped_variants_use_no_old_lists_and_no_wide_replace() -> None:

@@ -22,9 +22,11 @@ from lapp_cli.prompts import (
 )
 from lapp_cli.spec import SpecError, TaskSpec, load_task
 from lapp_cli.spec.models import LlmVar
-from lapp_cli.state import STATE_VARIABLES, describe
+from lapp_cli.state import schema_for
 
 from .conftest import LAPP, ROOT
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 TASK_NAMES = ["plane", "stairs", "obstacles", "slope", "wave", "bounding", "cadence_high", "cadence_low", "jump",
               "backflip"]
@@ -36,7 +38,7 @@ def walking_pairs(spec: TaskSpec, n: int, seed: int = 0, T: int = 24) -> PairSet
     t = np.arange(T) * 0.02
     segs = {}
     for var in spec.state.llm:
-        shape = describe(var.name).shape
+        shape = GO2_STATE.describe(var.name).shape
         base = np.zeros((n, 2, T, *shape))
         if var.name == "command":
             base[..., 0] = rng.uniform(0, 2.2, (n, 2, 1))
@@ -61,9 +63,9 @@ def test_every_task_template_renders_with_generated_variables(name: str) -> None
     system = prompts[0].system
     assert "{{" not in system and "<!--" not in system
     for var in spec.state.llm:  # meaning, unit and shape come from the state registry
-        sv = STATE_VARIABLES[var.name]
+        sv = GO2_STATE[var.name]
         assert sv.description in system
-        size = STATE_VARIABLES[var.name].size
+        size = GO2_STATE[var.name].size
         assert (f"shape (24, {', '.join(map(str, sv.shape))}) per segment" if size > 1
                 else "one value per step, 24 per segment") in system
     for label in "0123":
@@ -88,7 +90,7 @@ def test_compact_serialisation_is_lossless_at_the_toml_decimals() -> None:
     spec = load_task(ROOT / "tasks" / "plane.toml")
     pairs = walking_pairs(spec, 1, seed=4)
     seg = {k: v[0, 1] for k, v in pairs.segments.items()}
-    text = serialize_segment(seg, spec.state.llm, "compact")
+    text = serialize_segment(seg, spec.state.llm, "compact", GO2_STATE)
     assert "[" not in text and "]" not in text
     lines = dict(line.split(": ", 1) for line in text.splitlines())
     assert lines["command.vy"] == "0 (all steps)"  # constant components are printed once
@@ -98,7 +100,7 @@ def test_compact_serialisation_is_lossless_at_the_toml_decimals() -> None:
         if var.name == "feet_contacts":
             continue
         arr = seg[var.name].reshape(24, -1)
-        for j, comp in enumerate(describe(var.name).labels or ("",)):
+        for j, comp in enumerate(GO2_STATE.describe(var.name).labels or ("",)):
             key = f"{var.name}.{comp}" if comp else var.name
             shown = lines[key].replace(" (all steps)", "").split()
             values = np.array([float(s) for s in shown])

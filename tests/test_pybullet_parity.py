@@ -25,9 +25,11 @@ from lapp_backends.pybullet import PybulletBackend
 from lapp_backends.robots import ROBOTS_DIR
 
 from lapp_cli.spec.models import SimSpec
-from lapp_cli.state import STATE_VARIABLES
+from lapp_cli.state import schema_for
 
 from .test_backend_conformance import trot_action
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 torch.set_num_threads(1)
 STILL_START = {"joint_pos_scale": (1.0, 1.0), "base_vel": 0.0}
@@ -51,13 +53,13 @@ def _flying(robot: str) -> SimSpec:
 
 
 def _differences(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> dict[str, float]:
-    return {name: float((a[name] - b[name]).abs().max()) for name in STATE_VARIABLES}
+    return {name: float((a[name] - b[name]).abs().max()) for name in GO2_STATE}
 
 
 def test_every_entry_has_the_same_shape_and_unit_on_both_backends(armature_free_robot: str) -> None:
     mj, pb = MujocoBackend(_flying(armature_free_robot)), PybulletBackend(_flying(armature_free_robot))
-    for name in STATE_VARIABLES:
-        assert mj.state[name].shape == pb.state[name].shape == (6, *STATE_VARIABLES[name].shape), name
+    for name in GO2_STATE:
+        assert mj.state[name].shape == pb.state[name].shape == (6, *GO2_STATE[name].shape), name
         assert mj.state[name].dtype == pb.state[name].dtype == torch.float32, name
     at_reset = _differences(mj.state, pb.state)
     assert max(at_reset.values()) < 1e-5, {k: v for k, v in at_reset.items() if v >= 1e-5}

@@ -11,7 +11,9 @@ import pytest
 import torch
 
 from lapp_cli.rewards import REWARD_TERMS
-from lapp_cli.state import STATE_VARIABLES
+from lapp_cli.state import schema_for
+
+GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
 N = 64
 
@@ -19,7 +21,7 @@ N = 64
 def random_state(seed: int = 0) -> dict[str, np.ndarray]:
     """Every state variable filled with values that exercise both sides of each term's conditions."""
     rng = np.random.default_rng(seed)
-    s = {name: rng.normal(size=(N, *v.shape)).astype(np.float32) for name, v in STATE_VARIABLES.items()}
+    s = {name: rng.normal(size=(N, *v.shape)).astype(np.float32) for name, v in GO2_STATE.items()}
     for name in ("feet_contacts", "feet_touchdown", "base_contact"):
         s[name] = (rng.random(s[name].shape) < 0.5).astype(np.float32)
     s["collisions"] = rng.integers(0, 5, size=(N, 1)).astype(np.float32)
@@ -141,7 +143,7 @@ def test_term_matches_formula(name):
 def test_requires_name_state_variables():
     for name, entry in REWARD_TERMS.items():
         assert entry.requires, name
-        assert set(entry.requires) <= set(STATE_VARIABLES), name
+        assert set(entry.requires) <= set(GO2_STATE), name
         assert entry.doc, name
 
 

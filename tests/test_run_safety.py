@@ -377,14 +377,16 @@ def test_failed_rounds_warn_and_training_goes_on(tmp_path: Path, monkeypatch: py
 
 def test_metrics_over_empty_or_nan_episodes_are_nan_with_a_warning() -> None:
     from lapp_cli.evaluation.metrics import required_state
-    from lapp_cli.state import describe
+    from lapp_cli.state import schema_for
+
+    GO2_STATE = schema_for("go2")
 
     spec = load_task(TASKS / "plane.toml")
     names = ["sync_error", "backflip_rotation", "gait", "fall_rate"]
     wanted = required_state(names, spec)
-    good = {n: np.zeros((20, *describe(n).shape), np.float32) for n in wanted}
-    empty = {n: np.zeros((0, *describe(n).shape), np.float32) for n in wanted}
-    nan = {n: np.full((20, *describe(n).shape), np.nan, np.float32) for n in wanted}
+    good = {n: np.zeros((20, *GO2_STATE.describe(n).shape), np.float32) for n in wanted}
+    empty = {n: np.zeros((0, *GO2_STATE.describe(n).shape), np.float32) for n in wanted}
+    nan = {n: np.full((20, *GO2_STATE.describe(n).shape), np.nan, np.float32) for n in wanted}
     episodes = Episodes([good, empty, nan], np.array([False, True, False]), 0.02)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

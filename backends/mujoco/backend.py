@@ -21,7 +21,7 @@ import torch
 from lapp_backends.base import StepResult
 from lapp_backends.common import MAX_SPEED, BackendCore, RawReadout
 from lapp_backends.mujoco.model import compile_model, restitution_solref, sensor_index
-from lapp_backends.robots import Robot, load_robot
+from lapp_backends.robots import resolve_robot
 from lapp_backends.rotations import rotate
 from mujoco import batch as mj_batch
 
@@ -39,15 +39,6 @@ def available_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         return os.cpu_count() or 1
-
-
-def resolve_robot(name: str) -> Robot:
-    """``go2`` (or another file in backends/robots), or ``menagerie:<name>`` when that package is there."""
-    if name.startswith("menagerie:"):
-        from lapp_backends.mujoco.menagerie import load_menagerie_robot
-
-        return load_menagerie_robot(name.partition(":")[2])
-    return load_robot(name)
 
 
 class MujocoBackend(BackendCore):

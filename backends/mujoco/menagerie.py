@@ -51,6 +51,16 @@ def _torque_limit(model: mujoco.MjModel, joint: int) -> float:
     raise ValueError(f"joint {model.joint(joint).name!r} has no force- or control-limited actuator")
 
 
+def _leg_groups(joints: list[str]) -> dict[str, tuple[str, ...]]:
+    """The Go2's joint groups (hip_left ... calf) by the joints' FL_hip_joint style names."""
+    def pick(part: str, legs: str) -> tuple[str, ...]:
+        return tuple(j for j in joints if j[:2] in legs.split() and j.split("_")[1] == part)
+
+    return {"hip_left": pick("hip", "FL RL"), "hip_right": pick("hip", "FR RR"),
+            "thigh_front": pick("thigh", "FL FR"), "thigh_rear": pick("thigh", "RL RR"),
+            "calf": pick("calf", "FL FR RL RR")}
+
+
 def robot_from_model(model: mujoco.MjModel, name: str, source: Path | None = None) -> Robot:
     """A legged robot description (legs FL FR RL RR: *_hip, *_thigh, *_calf bodies, sphere feet)."""
     bodies, feet = [], []
@@ -107,4 +117,5 @@ def robot_from_model(model: mujoco.MjModel, name: str, source: Path | None = Non
         thighs=tuple(f"{leg}_thigh" for leg in LEGS), calves=tuple(f"{leg}_calf" for leg in LEGS),
         base_height=float(model.body_pos[1][2]), target_base_height=0.34,
         default_joint_pos={j: float(v) for j, v in zip(hinges, home, strict=True)}, bodies=tuple(bodies),
+        joint_groups=_leg_groups(hinges),
         foot_contact=foot_contact, body_contact=body_contact, source=source or Path())

@@ -2,6 +2,11 @@
 
 Each backend builds its own model (MJCF, URDF, ...) from these; nothing here imports a simulator.
 Conventions: SI units, radians, positions relative to the parent body, quaternions w x y z.
+
+Every robot belongs to a family (``[robot] family``, "legged" when not given) whose state schema is the
+file ``<family>.family.toml`` next to the robot description, else the built-in one here.  A robot may
+instead give its bodies as a MuJoCo model (``mjcf = "arm.xml"``, next to it) and list the joints lapp
+actuates as ``[[joint]]`` tables; only the MuJoCo backend builds such a robot.
 """
 
 from __future__ import annotations
@@ -72,21 +77,34 @@ class Body:
 class Robot:
     name: str
     base: str
-    feet: tuple[str, ...]  # foot geom names (FL FR RL RR), spheres in the calves
-    hips: tuple[str, ...]
-    thighs: tuple[str, ...]
-    calves: tuple[str, ...]
-    base_height: float
-    target_base_height: float
     default_joint_pos: dict[str, float]
-    bodies: tuple[Body, ...]  # tree order: a parent comes before its children
-    foot_contact: ContactParams
-    body_contact: ContactParams
+    family: str = "legged"
+    # the legged family's parts: foot geom names (FL FR RL RR, spheres in the calves), hip/thigh/calf bodies
+    feet: tuple[str, ...] = ()
+    hips: tuple[str, ...] = ()
+    thighs: tuple[str, ...] = ()
+    calves: tuple[str, ...] = ()
+    base_height: float = 0.0
+    target_base_height: float = 0.0
+    bodies: tuple[Body, ...] = ()  # tree order: a parent comes before its children
+    foot_contact: ContactParams | None = None
+    body_contact: ContactParams | None = None
+    mjcf: Path | None = None  # the bodies as a MuJoCo model file instead of ``bodies``
+    joints: tuple[Joint, ...] = ()  # with ``mjcf``: the joints lapp actuates, in action order
+    joint_groups: dict[str, tuple[str, ...]] = field(default_factory=dict)  # names a task may set a pose by
     source: Path = field(default=Path(), compare=False)
 
     @property
     def actuated_joints(self) -> tuple[Joint, ...]:
+        if self.mjcf is not None:
+            return self.joints
         return tuple(b.joint for b in self.bodies if b.joint is not None and b.joint.type == "hinge")
+
+    @property
+    def groups(self) -> dict[str, tuple[str, ...]]:
+        """Label groups a family file's shapes and labels may name: its joints and its feet, short names."""
+        return {"joints": tuple(j.removesuffix("_joint") for j in self.joint_names),
+                "feet": tuple(f.removesuffix("_foot") for f in self.feet)}
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -146,16 +164,21 @@ def _joint(table: dict[str, Any] | None, defaults: dict[str, Any]) -> Joint | No
         frictionloss=float(table.get("frictionloss", defaults["frictionloss"])))
 
 
+def builtin_robots() -> list[str]:
+    return sorted(p.stem for p in ROBOTS_DIR.glob("*.toml") if not p.name.endswith(".family.toml"))
+
+
 def load_robot(name_or_path: str | Path = "go2") -> Robot:
     """Load ``backends/robots/<name>.toml`` (or a path to such a file)."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
         path = ROBOTS_DIR / f"{name_or_path}.toml"
     if not path.is_file():
-        known = ", ".join(sorted(p.stem for p in ROBOTS_DIR.glob("*.toml")))
-        raise FileNotFoundError(f"no robot description {path}; built-in robots: {known}")
+        raise FileNotFoundError(f"no robot description {path}; built-in robots: {', '.join(builtin_robots())}")
     data = tomllib.loads(path.read_text(encoding="utf-8"))
     head = data["robot"]
+    if "mjcf" in head:
+        return _mjcf_robot(path, head, data)
     contacts = {kind: _contact(table) for kind, table in data["contact"].items()}
     bodies = []
     seen = {"world"}
@@ -178,18 +201,87 @@ def load_robot(name_or_path: str | Path = "go2") -> Robot:
             joint=_joint(b.get("joint"), data["joint_defaults"]), geoms=geoms,
             quat=_tuple(b.get("quat", (1, 0, 0, 0)), 4, "quat")))
     robot = Robot(
-        name=head["name"], base=head["base"], feet=tuple(head["feet"]), hips=tuple(head["hips"]),
+        name=head["name"], base=head["base"], family=head.get("family", "legged"), feet=tuple(head["feet"]),
+        hips=tuple(head["hips"]),
         thighs=tuple(head["thighs"]), calves=tuple(head["calves"]), base_height=float(head["base_height"]),
         target_base_height=float(head["target_base_height"]),
         default_joint_pos={k: float(v) for k, v in head["default_joint_pos"].items()},
-        bodies=tuple(bodies), foot_contact=contacts["foot"], body_contact=contacts["body"], source=path)
+        bodies=tuple(bodies), foot_contact=contacts["foot"], body_contact=contacts["body"],
+        joint_groups=_joint_groups(head, path), source=path)
     for foot in robot.feet:
         if not robot.geom(foot).is_foot:
             raise ValueError(f"{path.name}: foot {foot!r} is not a geom with contact = \"foot\"")
+    return _check_joints(robot, path)
+
+
+def _joint_groups(head: dict[str, Any], path: Path) -> dict[str, tuple[str, ...]]:
+    return {g: tuple(joints) for g, joints in head.get("joint_groups", {}).items()}
+
+
+def _check_joints(robot: Robot, path: Path) -> Robot:
     missing = set(robot.joint_names) ^ set(robot.default_joint_pos)
     if missing:
         raise ValueError(f"{path.name}: default_joint_pos and the joints disagree on {sorted(missing)}")
+    for group, joints in robot.joint_groups.items():
+        unknown = [j for j in joints if j not in robot.joint_names]
+        if unknown:
+            raise ValueError(f"{path.name}: joint group {group!r} names unknown joints {unknown}")
     return robot
 
 
-__all__ = ["Body", "ContactParams", "Geom", "Joint", "Robot", "load_robot"]
+def default_joint_angles(robot: Robot, overrides: dict[str, float]) -> dict[str, float]:
+    """The robot's default joint angles with a task's overrides: joint groups first, then single joints."""
+    pose = dict(robot.default_joint_pos)
+    for key, value in overrides.items():
+        for joint in robot.joint_groups.get(key, ()):
+            pose[joint] = value
+    for key, value in overrides.items():
+        if key in pose and key not in robot.joint_groups:
+            pose[key] = value
+    return pose
+
+
+def _mjcf_robot(path: Path, head: dict[str, Any], data: dict[str, Any]) -> Robot:
+    """A robot whose bodies are a MuJoCo model next to its description; ``[[joint]]`` lists what lapp drives."""
+    mjcf = path.parent / head["mjcf"]
+    if not mjcf.is_file():
+        raise FileNotFoundError(f"{path.name}: robot.mjcf {head['mjcf']!r} not found next to it")
+    defaults = {"damping": 0.0, "armature": 0.0, "frictionloss": 0.0, **data.get("joint_defaults", {})}
+    joints = tuple(_joint({"axis": (0, 0, 1), **j}, defaults) for j in data.get("joint", []))
+    if not joints:
+        raise ValueError(f"{path.name}: a robot given as robot.mjcf lists its actuated joints as [[joint]] tables")
+    robot = Robot(name=head["name"], base=head.get("base", "world"), family=head.get("family", "legged"),
+                  default_joint_pos={k: float(v) for k, v in head.get("default_joint_pos", {}).items()},
+                  mjcf=mjcf, joints=joints, joint_groups=_joint_groups(head, path), source=path)
+    return _check_joints(robot, path)
+
+
+def resolve_robot(name: str) -> Robot:
+    """A ``[sim] robot`` value: a built-in name, a path to a robot file, or ``menagerie:<name>``."""
+    if name.startswith("menagerie:"):
+        from lapp_backends.mujoco.menagerie import load_menagerie_robot
+
+        return load_menagerie_robot(name.partition(":")[2])
+    return load_robot(name)
+
+
+def family_file(robot: Robot) -> Path:
+    """``<family>.family.toml`` next to the robot's description, else the built-in one."""
+    name = f"{robot.family}.family.toml"
+    for folder in (robot.source.parent if robot.source != Path() else None, ROBOTS_DIR):
+        if folder is not None and (folder / name).is_file():
+            return folder / name
+    known = sorted(p.name.removesuffix(".family.toml") for p in ROBOTS_DIR.glob("*.family.toml"))
+    raise FileNotFoundError(f"robot {robot.name!r}: no family file {name} next to {robot.source.name or 'it'} "
+                            f"(built-in families: {', '.join(known)})")
+
+
+def family_of(robot: Robot) -> Any:  # lapp_cli.state.Family
+    """The robot's family, its shapes resolved against this robot's joints and feet."""
+    from lapp_cli.state import load_family
+
+    return load_family(family_file(robot), robot.groups)
+
+
+__all__ = ["Body", "ContactParams", "Geom", "Joint", "Robot", "family_file", "family_of", "load_robot",
+           "resolve_robot"]

@@ -63,7 +63,10 @@ class TaskEnv:
         import torch
         from lapp_backends import load_backend_class
 
+        from lapp_cli.state import schema_for
+
         self.spec = spec
+        self.schema = schema_for(spec.sim.robot)  # the robot family's named state
         factory = backend_factory or load_backend_class(spec.sim.backend)
         self.backend = factory(spec.sim) if device is None else factory(spec.sim, device=device)
         self.device = backend_device(self.backend)
@@ -77,8 +80,8 @@ class TaskEnv:
         self.max_episode_length = round(spec.sim.episode_length_s / self.dt)
         # the noise stream: seeded as before; on the CPU the draws are the same as they have always been
         generator = torch.Generator(device=self.device).manual_seed(spec.sim.seed + 7)
-        self.obs_builder = ObservationBuilder(spec.observation.policy, generator)
-        self.critic_builder = (ObservationBuilder(spec.observation.critic, generator)
+        self.obs_builder = ObservationBuilder(spec.observation.policy, generator, schema=self.schema)
+        self.critic_builder = (ObservationBuilder(spec.observation.critic, generator, schema=self.schema)
                                if spec.observation.critic else self.obs_builder)
         self.obs_noise = obs_noise
         self.reward = RewardComposer(spec.reward, self.dt)

@@ -9,12 +9,11 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
-from lapp_cli.state import describe
-
 if TYPE_CHECKING:
     from torch import Generator, Tensor
 
     from lapp_cli.spec.models import ObsTerm
+    from lapp_cli.state import StateVar
 
 
 class ObsSlice(NamedTuple):
@@ -25,15 +24,19 @@ class ObsSlice(NamedTuple):
 
 
 class ObservationBuilder:
-    def __init__(self, terms: Sequence[ObsTerm], generator: Generator | None = None) -> None:
-        """``terms`` in order; unknown state names raise ``KeyError``.  ``generator`` seeds the noise."""
+    def __init__(self, terms: Sequence[ObsTerm], generator: Generator | None = None, *,
+                 schema: Mapping[str, StateVar]) -> None:
+        """``terms`` in order, sized by the robot family's ``schema``; unknown state names raise ``KeyError``.
+        ``generator`` seeds the noise."""
         if not terms:
             raise ValueError("an observation needs at least one term")
         self.layout: list[ObsSlice] = []
         self._noise: list[float] = []
         start = 0
         for term in terms:
-            size = describe(term.name).size
+            if term.name not in schema:
+                raise KeyError(f"unknown state variable {term.name!r}; known: {', '.join(sorted(schema))}")
+            size = schema[term.name].size
             self.layout.append(ObsSlice(term.name, start, size, float(term.scale)))
             self._noise.append(float(term.noise))
             start += size

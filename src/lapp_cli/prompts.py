@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from lapp_cli.state import StateVar, describe
+from lapp_cli.state import StateVar, schema_for
 
 if TYPE_CHECKING:
     from lapp_cli.pairs import PairSet
@@ -117,11 +117,12 @@ def fmt_compact(values: np.ndarray, decimals: int) -> list[str]:
     return out
 
 
-def serialize_segment(segment: Mapping[str, np.ndarray], llm_vars: Sequence[LlmVar], style: Style) -> str:
+def serialize_segment(segment: Mapping[str, np.ndarray], llm_vars: Sequence[LlmVar], style: Style,
+                      schema: Mapping[str, StateVar]) -> str:
     """One segment (``name -> (T, *shape)``) as text lines, one block per variable in ``llm_vars`` order."""
     lines: list[str] = []
     for var in llm_vars:
-        sv = describe(var.name)
+        sv = schema[var.name]
         arr = np.asarray(segment[var.name], dtype=np.float64).reshape(len(segment[var.name]), -1)
         name = display_name(var)
         if style == "verbose":
@@ -143,11 +144,12 @@ def serialize_segment(segment: Mapping[str, np.ndarray], llm_vars: Sequence[LlmV
     return "\n".join(lines)
 
 
-def describe_variables(llm_vars: Sequence[LlmVar], segment_length: int, style: Style) -> str:
+def describe_variables(llm_vars: Sequence[LlmVar], segment_length: int, style: Style,
+                       schema: Mapping[str, StateVar]) -> str:
     """The generated ``{{variables}}`` block: meaning, unit, frame, shape and component order."""
     items = []
     for i, var in enumerate(llm_vars, 1):
-        sv = describe(var.name)
+        sv = schema[var.name]
         shape = f"shape ({', '.join(str(d) for d in (segment_length, *sv.shape))}) per segment" if sv.size > 1 \
             else f"one value per step, {segment_length} per segment"
         comps = _component_names(sv)
@@ -161,7 +163,8 @@ def describe_variables(llm_vars: Sequence[LlmVar], segment_length: int, style: S
     return "\n".join(items)
 
 
-def describe_format(llm_vars: Sequence[LlmVar], segment_length: int, style: Style) -> str:
+def describe_format(llm_vars: Sequence[LlmVar], segment_length: int, style: Style,
+                    schema: Mapping[str, StateVar]) -> str:
     """The generated ``{{data_format}}`` paragraph: how the numbers in the user message are laid out."""
     if style == "verbose":
         return (f"Data layout: each variable is one line holding its whole array, {segment_length} rows (one per "
@@ -171,9 +174,9 @@ def describe_format(llm_vars: Sequence[LlmVar], segment_length: int, style: Styl
             "one component has no \".component\". Numbers leave out the leading zero and trailing zeros "
             "(.5 means 0.50, -.03 means -0.03). A line ending in \"(all steps)\" holds one value that stayed the "
             "same for the whole segment.")
-    binary = [v for v in llm_vars if _is_binary(describe(v.name))]
+    binary = [v for v in llm_vars if _is_binary(schema[v.name])]
     for var in binary:
-        comps = " ".join(_component_names(describe(var.name)))
+        comps = " ".join(_component_names(schema[var.name]))
         text += (f" {display_name(var)} is one line of {segment_length} digit groups, one group per step, digits "
                  f"in the order {comps}: 1 = on the ground, 0 = in the air.")
     return text
@@ -198,8 +201,8 @@ class _Fill:
 
 # The one list of placeholder names: rendering fills these in, validation (``template_problems``) accepts them.
 FILLERS: dict[str, Callable[[_Fill], str]] = {
-    "variables": lambda f: describe_variables(f.llm_vars, f.T, f.style),
-    "data_format": lambda f: describe_format(f.llm_vars, f.T, f.style),
+    "variables": lambda f: describe_variables(f.llm_vars, f.T, f.style, schema_for(f.spec.sim.robot)),
+    "data_format": lambda f: describe_format(f.llm_vars, f.T, f.style, schema_for(f.spec.sim.robot)),
     "segment_length": lambda f: str(f.T),
     "segment_seconds": lambda f: f"{f.T * f.dt:.3g}",
     "step_seconds": lambda f: f"{f.dt:.3g}",
@@ -260,6 +263,7 @@ class PromptBuilder:
         self.style: Style = style or spec.prompt.serialization
         raw = template if template is not None else template_path(spec).read_text(encoding="utf-8")
         self.llm_vars = list(spec.state.llm)
+        self.schema = schema_for(spec.sim.robot)
         problems = template_problems(raw, [v.name for v in self.llm_vars])
         if problems:  # a task file's template was checked by load_task; this catches a template given here
             raise ValueError("prompt template: " + "; ".join(f"line {line}: {msg}" if line else msg
@@ -291,7 +295,7 @@ class PromptBuilder:
             parts = [f"Pair {k}"]
             for side in (0, 1):
                 seg = {v.name: pairs.segments[v.name][i, side] for v in self.llm_vars}
-                parts.append(f"Segment {side}\n{serialize_segment(seg, self.llm_vars, self.style)}")
+                parts.append(f"Segment {side}\n{serialize_segment(seg, self.llm_vars, self.style, self.schema)}")
             blocks.append("\n".join(parts))
         return "\n\n".join(blocks)
 

@@ -1,19 +1,41 @@
-"""The named-state contract shared by every backend and everything built on top of it.
+"""The named-state contract: what a backend fills and everything above it reads, per robot family.
 
 A backend fills a dictionary ``state[name] -> tensor (num_envs, *shape)`` every policy step.  Policy
 observations, env-reward terms, the LLM's state variables, predictor inputs and metrics are all built
 from this dictionary by name, so a new backend that fills it reuses everything above it.
 
-This module is data only: importing it must stay cheap (no torch, no simulator).
+Which names exist, and their shapes, units and frames, is data: a robot description names its family
+(``family = "legged"``) and the family file (``<family>.family.toml`` next to the robot description, or a
+built-in one in ``lapp_backends/robots``) declares the state schema.  ``schema_for(robot)`` reads it once.
+
+Importing this module stays cheap (no torch, no simulator).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
+# The legged family's foot labels in the Go2's order: the per-foot metrics' ``foot`` parameter names these.
 FEET = ("FL", "FR", "RL", "RR")
-LEGS = FEET
-JOINTS = tuple(f"{leg}_{part}" for leg in LEGS for part in ("hip", "thigh", "calf"))
+
+BASES = ("floating", "fixed")
+FILLS = ("legged", "articulated")
+
+# What the articulated fill (any fixed-base robot) can fill an entry from: its ``source`` key.
+SOURCES = {
+    "joint_pos": "joint angles", "joint_vel": "joint velocities",
+    "joint_pos_rel": "joint angles minus the default pose", "torques": "actuator torques of the last physics step",
+    "joint_limit_violation": "how far each joint is outside its soft limits",
+    "site_pos": "world position of the MJCF site named by target",
+    "entity_pos": "world position of the family entity named by target",
+    "site_to_entity": "vector from a site to an entity, target = \"site>entity\"",
+    "step": "kept by the step bookkeeping; the entry's name says which (actions, last_actions, joint_acc, time)",
+}
+STEP_ENTRIES = ("actions", "last_actions", "joint_acc", "time")
 
 
 @dataclass(frozen=True)
@@ -26,6 +48,8 @@ class StateVar:
     frame: str
     description: str
     labels: tuple[str, ...] = ()  # names of the components along the last axis, when meaningful
+    source: str = ""  # what a generic fill reads it from (e.g. "joint_pos", "site_pos"); "" = the family's fill
+    target: str = ""  # the site or entity a source reads, when it reads one
 
     @property
     def size(self) -> int:
@@ -35,66 +59,134 @@ class StateVar:
         return n
 
 
-_XYZ = ("x", "y", "z")
-_RPY = ("roll", "pitch", "yaw")
+@dataclass(frozen=True)
+class Entity:
+    """A scene entity of a family (a goal point, ...), placed anew at each reset inside [low, high]."""
 
-STATE_VARIABLES: dict[str, StateVar] = {
-    v.name: v
-    for v in [
-        StateVar("command", (3,), "m/s, m/s, rad/s", "body (heading)",
-                 "commanded forward velocity, lateral velocity and yaw rate", ("vx", "vy", "yaw_rate")),
-        StateVar("base_lin_vel", (3,), "m/s", "body", "base linear velocity in the base frame "
-                 "(x forward, y left, z up)", _XYZ),
-        StateVar("base_ang_vel", (3,), "rad/s", "body", "base angular velocity in the base frame "
-                 "(roll rate, pitch rate, yaw rate)", _RPY),
-        StateVar("base_lin_vel_world", (3,), "m/s", "world", "base linear velocity in the world frame", _XYZ),
-        StateVar("base_ang_vel_world", (3,), "rad/s", "world", "base angular velocity in the world frame", _XYZ),
-        StateVar("projected_gravity", (3,), "1", "body",
-                 "unit gravity vector expressed in the base frame; (0, 0, -1) when upright", _XYZ),
-        StateVar("base_rpy", (3,), "rad", "world", "base roll, pitch and yaw (ZYX Euler angles)", _RPY),
-        StateVar("base_pos", (3,), "m", "world", "base position in the world frame", _XYZ),
-        StateVar("base_height", (1,), "m", "terrain",
-                 "height of the base above the terrain directly below it"),
-        StateVar("base_height_max", (1,), "m", "terrain",
-                 "highest base height above the terrain reached so far in this episode"),
-        StateVar("ground_height", (1,), "m", "world", "terrain height directly below the base"),
-        StateVar("feet_contacts", (4,), "0/1", "-", "whether each foot touches the ground (FL FR RL RR)", FEET),
-        StateVar("feet_contact_forces", (4, 3), "N", "world",
-                 "contact force on each foot (FL FR RL RR), x y z", _XYZ),
-        StateVar("feet_heights", (4,), "m", "terrain",
-                 "height of each foot's lowest point above the terrain below it (FL FR RL RR)", FEET),
-        StateVar("feet_air_time", (4,), "s", "-", "time since each foot last touched the ground", FEET),
-        StateVar("feet_touchdown", (4,), "0/1", "-",
-                 "1 on the policy step a foot touches down after being in the air", FEET),
-        StateVar("feet_last_air_time", (4,), "s", "-",
-                 "length of the flight that ended with the latest touch-down of each foot", FEET),
-        StateVar("feet_slip_speed", (4,), "m/s", "world",
-                 "horizontal speed of each foot's contact point while in contact, 0 in the air", FEET),
-        StateVar("joint_pos", (12,), "rad", "joint", "joint angles (FL FR RL RR; hip, thigh, calf)", JOINTS),
-        StateVar("joint_vel", (12,), "rad/s", "joint", "joint velocities", JOINTS),
-        StateVar("joint_acc", (12,), "rad/s^2", "joint",
-                 "joint accelerations, finite difference over one policy step", JOINTS),
-        StateVar("joint_pos_rel", (12,), "rad", "joint", "joint angles minus the default pose", JOINTS),
-        StateVar("joint_limit_violation", (12,), "rad", "joint",
-                 "how far each joint is outside its soft limits (0 inside)", JOINTS),
-        StateVar("torques", (12,), "N m", "joint", "PD torques applied in the last physics step", JOINTS),
-        StateVar("actions", (12,), "1", "joint", "the policy's action (joint-target offsets before scaling)",
-                 JOINTS),
-        StateVar("last_actions", (12,), "1", "joint", "the previous policy step's action", JOINTS),
-        StateVar("last_base_rpy", (3,), "rad", "world", "base_rpy one policy step earlier", _RPY),
-        StateVar("last_projected_gravity", (3,), "1", "body", "projected_gravity one policy step earlier", _XYZ),
-        StateVar("collisions", (1,), "count", "-",
-                 "number of penalised bodies (thighs, calves) touching the ground"),
-        StateVar("base_contact", (1,), "0/1", "-", "whether the base or a hip touches the ground"),
-        StateVar("time", (1,), "s", "-", "time since the episode started"),
-    ]
-}
+    name: str
+    kind: str  # "goal": a point the robot does not touch, drawn uniformly in the box
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+    description: str = ""
 
 
-def describe(name: str) -> StateVar:
-    """Return the registry entry for ``name`` or raise ``KeyError`` with the known names."""
+@dataclass(frozen=True)
+class Family(Mapping[str, StateVar]):
+    """A robot family: its state schema (a mapping name -> ``StateVar``), how it is spawned, its entities."""
+
+    name: str
+    description: str
+    base: str  # "floating": free base spawned on terrain tiles; "fixed": welded to the world
+    fill: str  # which named-state fill the backends run for it ("legged" or "articulated")
+    variables: dict[str, StateVar]
+    entities: dict[str, Entity] = field(default_factory=dict)
+    source: Path = field(default=Path(), compare=False)
+
+    def __getitem__(self, name: str) -> StateVar:
+        return self.variables[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.variables)
+
+    def __len__(self) -> int:
+        return len(self.variables)
+
+    def __hash__(self) -> int:
+        return hash((self.name, str(self.source)))
+
+    def describe(self, name: str) -> StateVar:
+        """The entry for ``name``, or ``KeyError`` naming the family and its known names."""
+        try:
+            return self.variables[name]
+        except KeyError:
+            known = ", ".join(sorted(self.variables))
+            raise KeyError(f"unknown state variable {name!r} for the {self.name} family; known: {known}") from None
+
+
+class FamilyFileError(ValueError):
+    """A family file that cannot be read as a state schema; the message names the file and the key."""
+
+
+def _resolve_dim(value: Any, groups: Mapping[str, tuple[str, ...]], where: str) -> int:
+    if isinstance(value, str):
+        if value not in groups:
+            raise FamilyFileError(f"{where}: unknown group {value!r} (the robot has: {', '.join(groups)})")
+        return len(groups[value])
+    if isinstance(value, int) and not isinstance(value, bool) and value > 0:
+        return value
+    raise FamilyFileError(f"{where}: a shape entry is a positive integer or a group name, not {value!r}")
+
+
+def parse_family(data: Mapping[str, Any], groups: Mapping[str, tuple[str, ...]], path: Path) -> Family:
+    """A ``Family`` from a family file's tables; ``groups`` (e.g. feet, joints -> labels) resolve its shapes."""
+    head = data.get("family")
+    if not isinstance(head, dict) or "name" not in head:
+        raise FamilyFileError(f"{path}: [family] with a name is required")
+    base = head.get("base", "floating")
+    if base not in BASES:
+        raise FamilyFileError(f"{path}: family.base must be one of {', '.join(BASES)}, not {base!r}")
+    subst = {g: " ".join(labels) for g, labels in groups.items()}
+    variables: dict[str, StateVar] = {}
+    for name, table in (data.get("state") or {}).items():
+        where = f"{path}: state.{name}"
+        try:
+            shape = tuple(_resolve_dim(d, groups, f"{where}.shape") for d in table["shape"])
+            labels = table.get("labels", ())
+            if isinstance(labels, str):
+                if labels not in groups:
+                    raise FamilyFileError(f"{where}.labels: unknown group {labels!r}")
+                labels = groups[labels]
+            variables[name] = StateVar(
+                name, shape, str(table["unit"]), str(table["frame"]), str(table["description"]).format(**subst),
+                tuple(str(x) for x in labels), str(table.get("source", "")), str(table.get("target", "")))
+        except KeyError as exc:
+            raise FamilyFileError(f"{where}: missing key {exc.args[0]!r} (each entry needs shape, unit, frame, "
+                                  "description)") from None
+    entities = {}
+    for name, table in (data.get("entities") or {}).items():
+        try:
+            entities[name] = Entity(name, str(table.get("kind", "goal")), tuple(map(float, table["low"])),
+                                    tuple(map(float, table["high"])), str(table.get("description", "")))
+        except (KeyError, TypeError, ValueError):
+            raise FamilyFileError(f"{path}: entities.{name} needs low and high, three numbers each") from None
+    fill = str(head.get("fill", head["name"]))
+    if fill not in FILLS:
+        raise FamilyFileError(f"{path}: family.fill must be one of {', '.join(FILLS)}, not {fill!r}")
+    if "actions" not in variables:
+        raise FamilyFileError(f"{path}: every family declares state.actions (the policy's output, per joint)")
+    if fill == "articulated":
+        for var in variables.values():
+            _check_source(var, entities, path)
+    return Family(str(head["name"]), str(head.get("description", "")), base, fill, variables, entities, path)
+
+
+def _check_source(var: StateVar, entities: Mapping[str, Entity], path: Path) -> None:
+    where = f"{path}: state.{var.name}.source"
+    if var.source not in SOURCES:
+        raise FamilyFileError(f"{where}: {var.source!r} is not one of {', '.join(SOURCES)}")
+    if var.source == "step" and var.name not in STEP_ENTRIES:
+        raise FamilyFileError(f"{where}: 'step' entries are named {', '.join(STEP_ENTRIES)}")
+    wanted = {"entity_pos": [var.target], "site_to_entity": var.target.split(">")[1:]}.get(var.source, [])
+    if var.source in ("site_pos", "entity_pos", "site_to_entity") and not var.target:
+        raise FamilyFileError(f"{where}: {var.source!r} needs a target")
+    for entity in wanted:
+        if entity not in entities:
+            raise FamilyFileError(f"{where}: no entity {entity!r} (entities: {', '.join(entities) or 'none'})")
+
+
+def load_family(path: Path, groups: Mapping[str, tuple[str, ...]]) -> Family:
+    import tomllib
+
     try:
-        return STATE_VARIABLES[name]
-    except KeyError:
-        known = ", ".join(sorted(STATE_VARIABLES))
-        raise KeyError(f"unknown state variable {name!r}; known: {known}") from None
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise FamilyFileError(f"{path}: not a readable TOML family file ({exc})") from None
+    return parse_family(data, groups, path)
+
+
+@functools.cache
+def schema_for(robot: str = "go2") -> Family:
+    """The state schema of a robot (a ``[sim] robot`` value: a built-in name, a robot file, ``menagerie:X``)."""
+    from lapp_backends.robots import family_of, resolve_robot
+
+    return family_of(resolve_robot(robot))

@@ -12,19 +12,20 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from lapp_cli.evaluation.metrics import Episodes
-from lapp_cli.state import describe
 
 if TYPE_CHECKING:
     from torch import Tensor
 
     from lapp_cli.evaluation.policy import LoadedPolicy
+    from lapp_cli.state import StateVar
 
 
 class EpisodeRecorder:
     """Listener: the first episode of each of ``num_envs`` envs, ``names`` only, at most ``max_steps`` steps."""
 
-    def __init__(self, names: Sequence[str], num_envs: int, max_steps: int) -> None:
-        self.buffers = {n: np.zeros((num_envs, max_steps, *describe(n).shape), dtype=np.float32) for n in names}
+    def __init__(self, names: Sequence[str], num_envs: int, max_steps: int,
+                 schema: Mapping[str, StateVar]) -> None:
+        self.buffers = {n: np.zeros((num_envs, max_steps, *schema[n].shape), dtype=np.float32) for n in names}
         self.length = np.zeros(num_envs, dtype=np.int64)
         self.active = np.ones(num_envs, dtype=bool)
         self.max_steps = max_steps
@@ -54,7 +55,7 @@ def run_episodes(loaded: LoadedPolicy, names: Sequence[str], max_steps: int | No
 
     env = loaded.env
     limit = env.max_episode_length if max_steps is None else min(max_steps, env.max_episode_length)
-    recorder = EpisodeRecorder(names, env.num_envs, limit)
+    recorder = EpisodeRecorder(names, env.num_envs, limit, env.schema)
     env.listeners.append(recorder)
     terminated = np.zeros(env.num_envs, dtype=bool)
     try:

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from lapp_cli.io import atomic_write_text
-from lapp_cli.state import describe
 
 if TYPE_CHECKING:
     from lapp_cli.evaluation.policy import LoadedPolicy
@@ -88,7 +87,7 @@ def deployment_info(loaded: LoadedPolicy, fmt: Format, out: Path) -> dict[str, A
     joints = [j.name for j in robot.actuated_joints]
     layout = []
     for term, (name, start, size, scale) in zip(spec.observation.policy, loaded.env.obs_builder.layout, strict=True):
-        var = describe(name)
+        var = loaded.env.schema[name]
         layout.append({"name": name, "start": start, "size": size, "scale": scale, "shape": list(var.shape),
                        "unit": var.unit, "frame": var.frame, "components": list(var.labels),
                        "description": var.description, "training_noise": term.noise})

@@ -9,7 +9,7 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "FeatureLayout": "features", "assemble_features": "features",
+    "FeatureLayout": "features",
     "PRESETS": "presets", "apply_preset": "presets",
     "FitReport": "report", "MemberReport": "report", "should_stop": "report", "stop_epoch": "report",
     "select_members": "report",

@@ -16,10 +16,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from lapp_cli.state import describe
+from lapp_cli.state import schema_for
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import ObservationSpec, StateSpec
+    from lapp_cli.state import StateVar
 
 ACTION_VARIABLE = "actions"
 
@@ -27,12 +28,21 @@ ACTION_VARIABLE = "actions"
 @dataclass(frozen=True)
 class FeatureEntry:
     name: str  # state variable
+    shape: tuple[int, ...]  # its shape, from the robot family's schema
+    labels: tuple[str, ...]  # its components' names along the last axis (may be empty)
     components: tuple[int, ...] | None  # indices into the flattened variable; None = all
     scale: float = 1.0
 
     @property
+    def full_size(self) -> int:
+        n = 1
+        for d in self.shape:
+            n *= d
+        return n
+
+    @property
     def size(self) -> int:
-        return len(self.components) if self.components is not None else describe(self.name).size
+        return len(self.components) if self.components is not None else self.full_size
 
 
 @dataclass(frozen=True)
@@ -40,7 +50,20 @@ class FeatureLayout:
     entries: tuple[FeatureEntry, ...]
 
     @classmethod
-    def from_spec(cls, state: StateSpec, observation: ObservationSpec | None = None) -> FeatureLayout:
+    def from_spec(cls, state: StateSpec, observation: ObservationSpec | None = None,
+                  schema: Mapping[str, StateVar] | None = None) -> FeatureLayout:
+        """``schema``: the robot family's state (None: the default robot's, as ``[sim] robot`` defaults)."""
+        schema = schema if schema is not None else schema_for()
+
+        def describe(name: str) -> StateVar:
+            if name not in schema:
+                raise KeyError(f"unknown state variable {name!r}; known: {', '.join(sorted(schema))}")
+            return schema[name]
+
+        def entry(name: str, components: tuple[int, ...] | None, scale: float = 1.0) -> FeatureEntry:
+            var = describe(name)
+            return FeatureEntry(name, var.shape, var.labels, components, scale)
+
         entries: list[FeatureEntry] = []
         for name in state.predictor:
             var = describe(name)
@@ -50,16 +73,15 @@ class FeatureLayout:
                 if bad or not picked:
                     raise ValueError(f"predictor_components[{name!r}] = {picked}: indices must lie in "
                                      f"0..{var.size - 1} and not be empty")
-            entries.append(FeatureEntry(name, None if picked is None else tuple(picked)))
+            entries.append(entry(name, None if picked is None else tuple(picked)))
         for name in state.predictor_components:
             describe(name)  # a misspelt name is an error; a real one the predictor does not use is ignored
         if state.predictor_include_obs:
             if observation is None:
                 raise ValueError("predictor_include_obs is set: pass the observation spec")
-            entries += [FeatureEntry(t.name, None, float(t.scale)) for t in observation.policy]
+            entries += [entry(t.name, None, float(t.scale)) for t in observation.policy]
         if state.predictor_include_action:
-            describe(ACTION_VARIABLE)
-            entries.append(FeatureEntry(ACTION_VARIABLE, None))
+            entries.append(entry(ACTION_VARIABLE, None))
         if not entries:
             raise ValueError("the predictor has no inputs: state.predictor is empty")
         return cls(tuple(entries))
@@ -77,10 +99,10 @@ class FeatureLayout:
         """One readable name per feature column, e.g. ``base_lin_vel.x``."""
         out = []
         for e in self.entries:
-            var = describe(e.name)
-            idx = e.components if e.components is not None else range(var.size)
-            labels = var.labels if len(var.labels) == var.size else tuple(str(i) for i in range(var.size))
-            out += [f"{e.name}.{labels[i]}" if var.size > 1 else e.name for i in idx]
+            size = e.full_size
+            idx = e.components if e.components is not None else range(size)
+            labels = e.labels if len(e.labels) == size else tuple(str(i) for i in range(size))
+            out += [f"{e.name}.{labels[i]}" if size > 1 else e.name for i in idx]
         return out
 
     def assemble(self, arrays: Mapping[str, Any]) -> Any:
@@ -90,26 +112,31 @@ class FeatureLayout:
             raise KeyError(f"predictor inputs missing from the data: {missing} (have: {sorted(arrays)})")
         parts = []
         for e in self.entries:
-            var = describe(e.name)
             x = arrays[e.name]
-            nd = len(var.shape)
-            if tuple(x.shape[x.ndim - nd:]) != var.shape:
+            nd = len(e.shape)
+            if tuple(x.shape[x.ndim - nd:]) != e.shape:
                 raise ValueError(f"{e.name!r} has trailing shape {tuple(x.shape[x.ndim - nd:])}, "
-                                 f"expected {var.shape}")
-            x = x.reshape(*x.shape[:x.ndim - nd], var.size)
+                                 f"expected {e.shape}")
+            x = x.reshape(*x.shape[:x.ndim - nd], e.full_size)
             if e.components is not None:
                 x = _pick(x, e.components)
             parts.append(x * e.scale if e.scale != 1.0 else x)
         return _concat(parts)
 
     def to_json(self) -> list[dict[str, Any]]:
-        return [{"name": e.name, "components": None if e.components is None else list(e.components),
-                 "scale": e.scale} for e in self.entries]
+        return [{"name": e.name, "shape": list(e.shape), "labels": list(e.labels),
+                 "components": None if e.components is None else list(e.components), "scale": e.scale}
+                for e in self.entries]
 
     @classmethod
     def from_json(cls, data: Sequence[Mapping[str, Any]]) -> FeatureLayout:
-        return cls(tuple(FeatureEntry(d["name"], None if d["components"] is None else tuple(d["components"]),
-                                      float(d["scale"])) for d in data))
+        """A saved layout; one saved before layouts kept their shapes is the Go2's (the only robot then)."""
+        old = schema_for("go2")
+        return cls(tuple(FeatureEntry(
+            d["name"], tuple(int(x) for x in d["shape"]) if "shape" in d else old.describe(d["name"]).shape,
+            tuple(str(x) for x in d["labels"]) if "labels" in d else old.describe(d["name"]).labels,
+            None if d["components"] is None else tuple(int(c) for c in d["components"]), float(d["scale"]))
+            for d in data))
 
 
 _INDEX: dict[tuple[tuple[int, ...], Any], Any] = {}  # (components, device) -> index tensor on that device
@@ -137,9 +164,3 @@ def _concat(parts: list[Any]) -> Any:
     import numpy as np
 
     return np.concatenate([np.asarray(p, dtype=np.float32) for p in parts], axis=-1)
-
-
-def assemble_features(arrays: Mapping[str, Any], state: StateSpec,
-                      observation: ObservationSpec | None = None) -> Any:
-    """Shortcut: ``FeatureLayout.from_spec(state, observation).assemble(arrays)``."""
-    return FeatureLayout.from_spec(state, observation).assemble(arrays)

@@ -46,6 +46,7 @@ def run_fit(task_spec: TaskSpec, labels_path: str | Path, out_dir: str | Path | 
     The output folder is checked before the fit, so minutes of training are never lost to a bad path;
     paths are printed as plain text (escaped), never as rich markup."""
     from lapp_cli.predictor.fitting import fit_pairs
+    from lapp_cli.state import schema_for
 
     labels_path = Path(labels_path)
     out = Path(out_dir) if out_dir is not None else default_out_dir(labels_path)
@@ -69,6 +70,7 @@ def run_fit(task_spec: TaskSpec, labels_path: str | Path, out_dir: str | Path | 
                 progress.update(bars[member], total=epoch)
 
         reward, report = fit_pairs(pairs, pref, task_spec.state, task_spec.observation,
+                                   schema_for(task_spec.sim.robot),
                                    seed=task_spec.sim.seed if seed is None else seed,
                                    group_size=group_size, on_epoch=on_epoch)
     try:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -38,6 +38,7 @@ from lapp_cli.predictor.reward import PreferenceReward
 if TYPE_CHECKING:
     from lapp_cli.pairs import PairSet
     from lapp_cli.spec.models import ObservationSpec, PreferenceSpec, StateSpec
+    from lapp_cli.state import StateVar
 
 # on_epoch(member, epoch, train_loss, val_loss, stopped)
 EpochCallback = Callable[[int, int, float, float, bool], None]
@@ -209,8 +210,9 @@ def fit_ensemble(features: np.ndarray | Tensor, labels: np.ndarray | Tensor, spe
 
 
 def fit_pairs(pairs: PairSet, spec: PreferenceSpec, state: StateSpec, observation: ObservationSpec | None = None,
-              **kwargs: object) -> tuple[PreferenceReward, FitReport]:
-    """Assemble the predictor features of a labelled pair file and fit (``fit_ensemble``'s keywords)."""
-    layout = FeatureLayout.from_spec(state, observation)
+              schema: Mapping[str, StateVar] | None = None, **kwargs: object) -> tuple[PreferenceReward, FitReport]:
+    """Assemble the predictor features of a labelled pair file and fit (``fit_ensemble``'s keywords);
+    ``schema`` is the robot family's state (None: the default robot's)."""
+    layout = FeatureLayout.from_spec(state, observation, schema)
     features = layout.assemble(pairs.segments)
     return fit_ensemble(features, pairs.label, spec, layout=layout, **kwargs)  # type: ignore[arg-type]

@@ -12,17 +12,20 @@ import copy
 import importlib.metadata
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ValidationError
 
 from lapp_cli.registry import close_match
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.spec.models import EXAMPLES, NAMED_TABLES, TABLE_KEYS, LlmSpec, TaskSpec, table_entries
+from lapp_cli.spec.models import EXAMPLES, NAMED_TABLES, TABLE_KEYS, TERMINATION_READS, LlmSpec, TaskSpec, table_entries
 from lapp_cli.spec.secrets import is_secret_key, looks_secret, redact, shown_value
+
+if TYPE_CHECKING:
+    from lapp_cli.state import Family
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -442,16 +445,61 @@ def labeller_problem(llm: LlmSpec) -> str | None:
     return None
 
 
+def _robot_family(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | None,
+                  problems: list[tuple[Loc, str]]) -> Family | None:
+    """The robot's family (its state schema), or None with the problem noted.  A robot given as a file
+    (``robot = "arm.toml"``) is found like a template and stored as an absolute path."""
+    from lapp_backends.robots import resolve_robot
+
+    from lapp_cli.state import FamilyFileError, schema_for
+
+    sim = spec.sim
+    if sim.robot.endswith(".toml"):
+        origin = where(("sim", "robot")) if where else str(file)
+        found = find_file(sim.robot, Path(origin) if Path(origin).is_file() else Path(file))
+        if found is None:
+            problems.append((("sim", "robot"), f"robot file {sim.robot!r} not found"))
+            return None
+        sim.robot = str(found)
+    try:
+        robot = resolve_robot(sim.robot)
+        schema = schema_for(sim.robot)
+    except (FileNotFoundError, FamilyFileError, ValueError, KeyError, RuntimeError) as exc:
+        problems.append((("sim", "robot"), str(exc)))
+        return None
+    joints = set(robot.joint_names) | set(robot.joint_groups)
+    for key in sim.init.default_joint_pos:
+        if key not in joints:
+            problems.append((("sim", "init", "default_joint_pos", key), f"robot {robot.name!r} has no joint or "
+                             f"joint group {key!r}{close_match(key, joints)}"))
+    for name in sim.termination.model_fields_set:
+        value = getattr(sim.termination, name)
+        needs = TERMINATION_READS[name]
+        if value not in (None, False) and needs not in schema:
+            problems.append((("sim", "termination", name), f"the {schema.name} family has no {needs!r} to end "
+                             "an episode on"))
+    return schema
+
+
+def _unread(loc: Loc, what: str, requires: tuple[str, ...], schema: Family | None) -> list[tuple[Loc, str]]:
+    """A problem when ``what`` reads state the robot's family does not have."""
+    missing = [n for n in requires if schema is not None and n not in schema]
+    if not missing:
+        return []
+    return [(loc, f"{what} reads {', '.join(missing)}, which the {schema.name} family's state does not have")]  # type: ignore[union-attr]
+
+
 def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | None = None) -> None:
     """Names that pydantic cannot check: backends, reward terms, state variables, metrics, files, the prompt
     template's placeholders, the LLM provider.  Every problem is collected; raises ``SpecError.many``."""
     from lapp_cli.metrics import METRICS
     from lapp_cli.rewards import REWARD_TERMS
     from lapp_cli.segments import PAIR_SELECTORS
-    from lapp_cli.state import STATE_VARIABLES
 
     problems: list[tuple[Loc, str]] = []
     extra: list[SpecError] = []  # problems of other files (the template), already complete
+    schema = _robot_family(spec, file, where, problems)
+    known_state: Mapping[str, Any] = schema if schema is not None else {}
     sampling = spec.preference.sampling
     if sampling not in PAIR_SELECTORS:
         problems.append((("preference", "sampling"), f"unknown pair selector {sampling!r}"
@@ -475,19 +523,21 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
             REWARD_TERMS.get(name).resolve_params(term.params)
         except ValueError as exc:
             problems.append((("reward", name), str(exc)))
+        problems += _unread(("reward", name), f"reward term {name!r}", REWARD_TERMS.get(name).requires, schema)
     state_lists: list[tuple[Loc, str]] = [(("observation", "policy", t.name), t.name)
                                           for t in spec.observation.policy]
     state_lists += [(("observation", "critic", t.name), t.name) for t in spec.observation.critic or []]
     state_lists += [(("state", "llm", v.name), v.name) for v in spec.state.llm]
     state_lists += [(("state", "predictor", n), n) for n in spec.state.predictor]
     state_lists += [(("state", "predictor_components", n), n) for n in spec.state.predictor_components]
-    for loc, name in state_lists:
-        if name not in STATE_VARIABLES:
-            problems.append((loc, f"unknown state variable {name!r}{close_match(name, STATE_VARIABLES)}"))
+    for loc, name in state_lists if schema is not None else ():
+        if name not in known_state:
+            family = f" for the {schema.name} family" if schema is not None else ""
+            problems.append((loc, f"unknown state variable {name!r}{family}{close_match(name, known_state)}"))
     for name, comps in spec.state.predictor_components.items():
-        if name not in STATE_VARIABLES:
+        if name not in known_state:
             continue  # reported above
-        size = STATE_VARIABLES[name].size
+        size = known_state[name].size
         bad = [c for c in comps if not 0 <= c < size]
         if bad:
             problems.append((("state", "predictor_components", name), f"component {bad[0]} out of range "
@@ -508,6 +558,7 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
             METRICS.get(metric).resolve_params(params)
         except ValueError as exc:
             problems.append((loc, str(exc)))
+        problems += _unread(loc, f"metric {metric!r}", METRICS.get(metric).requires, schema)
     template = find_file(spec.prompt.template, Path(file))
     if template is None:
         problems.append((("prompt", "template"), f"template file {spec.prompt.template!r} not found"))

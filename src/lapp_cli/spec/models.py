@@ -166,6 +166,11 @@ class CommandSpec(Strict):
     _check = field_validator("lin_vel_x", "lin_vel_y", "ang_vel_yaw")(_ordered)
 
 
+# the state variable each termination condition reads: a condition applies where the robot's family has it
+TERMINATION_READS = {"base_contact": "base_contact", "max_roll": "base_rpy", "max_pitch": "base_rpy",
+                     "min_base_height": "base_height"}
+
+
 class TerminationSpec(Strict):
     base_contact: bool = Field(True, description="end the episode when the base touches the ground")
     max_roll: float | None = Field(None, gt=0, description="rad; None = no limit")
@@ -179,28 +184,22 @@ class InitSpec(Strict):
                                    "to the joint limits")
     base_vel: float = Field(0.5, ge=0, description="reset base linear and angular velocity U(-v, v) each")
     default_joint_pos: dict[str, float] = Field(
-        default_factory=lambda: {"hip_left": 0.1, "hip_right": -0.1, "thigh_front": 0.8,
-                                 "thigh_rear": 1.0, "calf": -1.5},
-        description="default joint angle per joint group, rad")
+        default_factory=dict,
+        description="default joint angles, rad, over the robot description's: keys are the robot's joint "
+                    "groups (the Go2's: hip_left, hip_right, thigh_front, thigh_rear, calf) or joint names")
 
     _check_scale = field_validator("joint_pos_scale")(_ordered)
 
-    @field_validator("default_joint_pos")
-    @classmethod
-    def _known_joints(cls, v: dict[str, float]) -> dict[str, float]:
-        allowed = {"hip_left", "hip_right", "thigh_front", "thigh_rear", "calf"}
-        unknown = set(v) - allowed
-        if unknown:
-            raise ValueError(f"unknown joint group(s) {sorted(unknown)}; expected {sorted(allowed)}")
-        missing = allowed - set(v)
-        if missing:
-            raise ValueError(f"missing joint group(s) {sorted(missing)}")
-        return v
+
+class EntitySpec(Strict):
+    low: tuple[float, float, float] = Field(description="lower corner of the box the entity is drawn in, m")
+    high: tuple[float, float, float] = Field(description="upper corner, m")
 
 
 class SimSpec(Strict):
     backend: str = Field("mujoco", description="simulator: mujoco, pybullet or an installed lapp.simulators one")
-    robot: str = Field("go2", description="robot description")
+    robot: str = Field("go2", description="robot description: a built-in name (go2), a robot file (my_arm.toml, "
+                       "found like a prompt template) or menagerie:NAME")
     num_envs: int = Field(512, ge=1, le=65536, description="parallel environments")
     dt: float = Field(0.005, gt=0, le=0.05, description="physics time step, s")
     decimation: int = Field(4, ge=1, le=100, description="physics steps per policy step")
@@ -213,6 +212,8 @@ class SimSpec(Strict):
     commands: CommandSpec = Field(default_factory=CommandSpec, description="velocity command")
     termination: TerminationSpec = Field(default_factory=TerminationSpec, description="episode terminations")
     init: InitSpec = Field(default_factory=InitSpec, description="reset state")
+    entities: dict[str, EntitySpec] = Field(default_factory=dict, description="where the robot family's scene "
+                                            "entities (goals) are placed at reset, replacing the family's box")
 
     @property
     def policy_dt(self) -> float:

@@ -140,6 +140,7 @@ def relabel_and_fit(labeller: Any, pairs: PairSet, dataset: PairSet | None, spec
     """Label ``pairs``, push them into the FIFO dataset, fit a fresh ensemble. Runs in a worker thread."""
     from lapp_cli.labels import LabelContext
     from lapp_cli.predictor import fit_pairs
+    from lapp_cli.state import schema_for
 
     start = time.perf_counter()
     batch = labeller.label(pairs, LabelContext(iteration=iteration))
@@ -155,7 +156,8 @@ def relabel_and_fit(labeller: Any, pairs: PairSet, dataset: PairSet | None, spec
                             f"preference predictor (labeller {batch.labeller}: {counts.request_errors} failed "
                             f"requests, {counts.errors} unreadable replies, {counts.failed_prompts} failed prompts"
                             + (f"; {'; '.join(batch.notes)}" if batch.notes else "") + ")")
-    model, report = fit_pairs(new_dataset, spec.preference, spec.state, spec.observation, seed=seed)
+    model, report = fit_pairs(new_dataset, spec.preference, spec.state, spec.observation,
+                              schema_for(spec.sim.robot), seed=seed)
     return RelabelResult(iteration, labelled, new_dataset, model, report, batch, mid - start,
                          time.perf_counter() - mid)
 
