@@ -323,6 +323,9 @@ class BackendCore:
         self.episode_step[idx] = 0
         self._sample_commands(idx)
 
+    def _draw_joints(self, rows: np.ndarray) -> np.ndarray:
+        return draw_joints(self.sim, self._streams, rows, self.default_joint_pos, self._joint_lo, self._joint_hi)
+
     def _draw_spawn(self, rows: np.ndarray) -> Spawn:
         return draw_spawn(self.sim, self.terrain, self._streams, rows, self.default_joint_pos,
                           self._joint_lo, self._joint_hi)

@@ -42,10 +42,19 @@ def available_cores() -> int:
 
 
 class MujocoBackend(BackendCore):
+    """The legged family's MuJoCo backend; a robot given as an MJCF file gets ``ArticulatedBackend`` instead."""
+
+    def __new__(cls, sim: SimSpec, device: str = "cpu") -> MujocoBackend:
+        if cls is MujocoBackend and resolve_robot(sim.robot).mjcf is not None:
+            from lapp_backends.mujoco.articulated import ArticulatedBackend
+
+            return super().__new__(ArticulatedBackend)
+        return super().__new__(cls)
+
     def __init__(self, sim: SimSpec, device: str = "cpu") -> None:
         self._require_cpu(device, "MuJoCo")
         self._setup_core(sim, resolve_robot(sim.robot))
-        self.model, self.layout = compile_model(self.robot, sim, self.terrain)
+        self.model = self._compile()
         self.nthread = sim.solver.nthread or available_cores()
         self.batch = mj_batch.Batch(self.model, self.num_envs, nthread=self.nthread, persistent=True)
         self._qpos = self.batch.bind("qpos")
@@ -58,6 +67,10 @@ class MujocoBackend(BackendCore):
         self.reset()
 
     # ------------------------------------------------------------------ setup
+    def _compile(self) -> mujoco.MjModel:
+        model, self.layout = compile_model(self.robot, self.sim, self.terrain)
+        return model
+
     def _setup_constants(self) -> None:
         robot, lay = self.robot, self.layout
         self._i_foot_pos = sensor_index(lay.foot_pos, 3)

@@ -20,6 +20,13 @@ def check_supported(sim: SimSpec, file: str | None = None) -> None:
     if sim.robot.startswith("menagerie:"):
         raise SpecError(file, "sim.robot", f"robot {sim.robot!r} is not supported on pybullet: menagerie models "
                         "are MJCF files; use a robot description from lapp_backends/robots (e.g. 'go2')")
+    if sim.robot.endswith(".toml"):
+        from lapp_backends.robots import load_robot
+
+        robot = load_robot(sim.robot)
+        if robot.mjcf is not None or robot.family != "legged":
+            raise SpecError(file, "sim.robot", f"robot {robot.name!r} is not supported on pybullet: it builds "
+                            "legged robots from their bodies; a robot given as robot.mjcf runs on mujoco")
 
 
 __all__ = ["SUPPORTED_TERRAINS", "check_supported"]

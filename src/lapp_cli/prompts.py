@@ -216,9 +216,15 @@ PLACEHOLDERS = (*FILLERS, f"{VAR}:NAME")
 REQUIRED = "variables"
 
 
-def template_problems(raw: str, shown: Collection[str]) -> list[tuple[int, str]]:
+# placeholders filled from a state entry only some robot families have
+PLACEHOLDER_NEEDS = {"command_vx_range": "command"}
+
+
+def template_problems(raw: str, shown: Collection[str], state: Collection[str] | None = None
+                      ) -> list[tuple[int, str]]:
     """Every placeholder of template text ``raw`` that rendering would reject, as (line in the file, problem);
-    line 0 = the whole file.  ``shown`` = the state names in [state].llm (what ``{{var:NAME}}`` may name)."""
+    line 0 = the whole file.  ``shown`` = the state names in [state].llm (what ``{{var:NAME}}`` may name);
+    ``state`` = the robot family's state names (None: not checked)."""
     problems: list[tuple[int, str]] = []
     # Comments are blanked, not removed, so the offsets (and line numbers) stay those of the file.
     text = COMMENT.sub(lambda m: re.sub(r"[^\n]", " ", m.group(0)), raw)
@@ -239,6 +245,9 @@ def template_problems(raw: str, shown: Collection[str]) -> list[tuple[int, str]]
         elif key not in FILLERS or arg is not None:
             problems.append((line, f"unknown placeholder {match.group(0)}; known: "
                              + ", ".join(f"{{{{{p}}}}}" for p in PLACEHOLDERS)))
+        elif state is not None and PLACEHOLDER_NEEDS.get(key, "") not in (*state, ""):
+            problems.append((line, f"{match.group(0)} is filled from {PLACEHOLDER_NEEDS[key]!r}, which this "
+                             "robot's family does not have"))
         found.add(key)
     rest = PLACEHOLDER.sub(lambda m: " " * len(m.group(0)), text)
     for match in re.finditer(r"\{\{", rest):
@@ -264,7 +273,7 @@ class PromptBuilder:
         raw = template if template is not None else template_path(spec).read_text(encoding="utf-8")
         self.llm_vars = list(spec.state.llm)
         self.schema = schema_for(spec.sim.robot)
-        problems = template_problems(raw, [v.name for v in self.llm_vars])
+        problems = template_problems(raw, [v.name for v in self.llm_vars], self.schema)
         if problems:  # a task file's template was checked by load_task; this catches a template given here
             raise ValueError("prompt template: " + "; ".join(f"line {line}: {msg}" if line else msg
                                                              for line, msg in problems))

@@ -252,7 +252,12 @@ def run_plot(run: str | Path, console: Console, out: Path | None = None, checkpo
                                              f"{spec.task.name} — {_short(rundir)}", missing))
     else:
         console.print("[yellow]note[/yellow]: no TensorBoard scalars in this run yet; no learning curves")
-    if has_checkpoint:
+    from lapp_cli.state import schema_for
+
+    family = schema_for(spec.sim.robot)
+    if has_checkpoint and not set(eval_metrics.PLOT_STATE) <= set(family):
+        console.print(f"note: the {family.name} family has no feet and base to draw; no gait or base plots")
+    elif has_checkpoint:
         from lapp_cli.evaluation.episodes import run_episodes
         from lapp_cli.evaluation.policy import load_policy
 

@@ -24,7 +24,7 @@ import numpy as np
 from lapp_cli.metrics import METRICS
 from lapp_cli.metrics.library import episode_metric
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.state import FEET
+from lapp_cli.state import FEET, schema_for
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
@@ -143,6 +143,13 @@ def cannot_compute(name: str, spec: TaskSpec) -> str | None:
                 "[eval.success] with a condition (tasks/backflip.toml has one)")
     if name == "velocity_tracking" and not spec.sim.commands.enabled:
         return f"task {spec.task.name!r} has no velocity command (sim.commands.enabled = false)"
+    if name in FLAGS:
+        return None
+    schema = schema_for(spec.sim.robot)
+    missing = [v for row in rows(name) for v in METRICS.get(row.metric).requires if v not in schema]
+    if missing:
+        return (f"{name} reads {', '.join(dict.fromkeys(missing))}, which the {schema.name} family of robot "
+                f"{spec.sim.robot!r} does not have")
     return None
 
 
@@ -172,7 +179,8 @@ def resolve(names: str | Sequence[str], spec: TaskSpec) -> list[str]:
 
 def required_state(names: Sequence[str], spec: TaskSpec) -> list[str]:
     """State variables to record so that ``names`` (and the plots) can be computed."""
-    wanted: list[str] = list(PLOT_STATE)
+    schema = schema_for(spec.sim.robot)
+    wanted: list[str] = [v for v in PLOT_STATE if v in schema] or ["actions"]  # every family has actions
     metrics = [row.metric for n in names if n not in FLAGS for row in rows(n)]
     rule = success_rule(spec)
     if "success_rate" in names and rule is not None:

@@ -472,10 +472,18 @@ def _robot_family(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] 
         if key not in joints:
             problems.append((("sim", "init", "default_joint_pos", key), f"robot {robot.name!r} has no joint or "
                              f"joint group {key!r}{close_match(key, joints)}"))
-    for name in sim.termination.model_fields_set:
+    for name in sim.entities:
+        if name not in schema.entities:
+            problems.append((("sim", "entities", name), f"the {schema.name} family has no entity {name!r} "
+                             f"(entities: {', '.join(schema.entities) or 'none'})"))
+    if schema.base == "fixed":  # the switches (their parameters alone switch nothing on)
+        for name in ("friction", "restitution", "added_mass", "mass_scale", "push_interval_s", "air_start_fraction"):
+            if getattr(sim.randomization, name) not in (None, 0.0):
+                problems.append((("sim", "randomization", name), f"the {schema.name} family has a fixed base: "
+                                 "domain randomisation and pushes are for floating-base robots"))
+    for name, needs in TERMINATION_READS.items():  # base_contact (on by default) applies where the family has it
         value = getattr(sim.termination, name)
-        needs = TERMINATION_READS[name]
-        if value not in (None, False) and needs not in schema:
+        if name != "base_contact" and value is not None and needs not in schema:
             problems.append((("sim", "termination", name), f"the {schema.name} family has no {needs!r} to end "
                              "an episode on"))
     return schema
@@ -563,7 +571,7 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
     if template is None:
         problems.append((("prompt", "template"), f"template file {spec.prompt.template!r} not found"))
     else:
-        extra += _template_problems(template, spec)
+        extra += _template_problems(template, spec, schema)
     reason = labeller_problem(spec.llm)
     if reason:
         problems.append((("llm", "labeller"), reason))
@@ -573,7 +581,7 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
         raise SpecError.many(errors)
 
 
-def _template_problems(path: Path, spec: TaskSpec) -> list[SpecError]:
+def _template_problems(path: Path, spec: TaskSpec, schema: Mapping[str, Any] | None) -> list[SpecError]:
     """The template's placeholder problems, each as ``TEMPLATE:LINE: message``."""
     from lapp_cli.prompts import template_problems
 
@@ -582,7 +590,7 @@ def _template_problems(path: Path, spec: TaskSpec) -> list[SpecError]:
     except SpecError as exc:
         return [exc]
     return [SpecError(f"{path}:{line}" if line else path, None, message)
-            for line, message in template_problems(text, [v.name for v in spec.state.llm])]
+            for line, message in template_problems(text, [v.name for v in spec.state.llm], schema)]
 
 
 TRUST_PLUGINS_ENV = "LAPP_TRUST_PLUGINS"
