@@ -13,6 +13,7 @@ Step protocol (the env wrapper drives it):
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -41,7 +42,9 @@ class Backend(Protocol):
     device: str  # where ``state`` lives ("cpu" for the MuJoCo and PyBullet backends)
     state: dict[str, Tensor]  # live named state, each (num_envs, *shape), float32 torch tensors on ``device``
 
-    def __init__(self, sim: SimSpec, device: str = "cpu") -> None: ...
+    def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
+        """``reads``: the state entries the task reads (None: every entry of the robot family's schema); a
+        backend may keep and fill only those and what they need (``Family.closure``)."""
 
     def reset(self, ids: Tensor | None = None) -> None:
         """Reset the given envs (all when None) and refresh their entries of ``state``."""

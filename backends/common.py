@@ -11,7 +11,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -56,7 +56,7 @@ def update_previous_step_entries(state: dict[str, Tensor], last_joint_vel: Tenso
     if "joint_acc" in state:
         torch.sub(state["joint_vel"], last_joint_vel, out=state["joint_acc"])
         state["joint_acc"].div_(dt)
-    if "feet_contacts" in state:
+    if "feet_air_time" in state:  # with feet_contacts, feet_touchdown and feet_last_air_time (the family's needs)
         update_feet_air(state, last_contact, dt)
     if "base_height_max" in state:
         torch.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
@@ -254,7 +254,8 @@ class BackendCore:
         if device != "cpu":
             raise ValueError(f"the {label} backend fills CPU tensors; move them to the device above it")
 
-    def _setup_core(self, sim: SimSpec, robot: Robot) -> None:
+    def _setup_core(self, sim: SimSpec, robot: Robot, reads: Collection[str] | None = None) -> None:
+        """``reads``: the entries the task reads (None: all); the state holds those and what they need."""
         from lapp_backends.streams import EnvStreams
         from lapp_backends.terrain import build_terrain
 
@@ -262,6 +263,7 @@ class BackendCore:
 
         self.sim, self.robot = sim, robot
         self.family = schema_for(sim.robot)
+        self._kept = self.family.closure(reads)
         self.terrain = build_terrain(sim.terrain, seed=sim.seed)
         self.num_envs = sim.num_envs
         self.num_actions = len(robot.joint_names)
@@ -287,7 +289,7 @@ class BackendCore:
         ``device`` that share their memory (``state``); the bookkeeping works on the tensors."""
         n, dev = self.num_envs, self.device
         self._np: dict[str, np.ndarray] = {
-            name: np.zeros((n, *var.shape), dtype=np.float32) for name, var in self.family.items()}
+            name: np.zeros((n, *self.family[name].shape), dtype=np.float32) for name in self._kept}
         self.state = {k: torch.from_numpy(v) for k, v in self._np.items()}
         self.episode_step = torch.zeros(n, dtype=torch.int64, device=dev)
         self._last_joint_vel = torch.zeros((n, self.num_actions), dtype=torch.float32, device=dev)
@@ -312,7 +314,8 @@ class BackendCore:
         s, dt = self.state, self.dt
         update_previous_step_entries(s, self._last_joint_vel, self._last_contact, dt)
         self.episode_step += 1
-        s["time"][:, 0] = self.episode_step.double() * dt
+        if "time" in s:
+            s["time"][:, 0] = self.episode_step.double() * dt
         return finish_step(s, torch.from_numpy(failed).to(self.device), self.sim.termination, self.episode_step,
                            self.max_episode_length, self._resample_steps, self._sample_commands)
 
@@ -364,65 +367,75 @@ class BackendCore:
         return {name: self._streams.uniform(rows, lo, hi, 3) for name, (lo, hi) in self._entity_range.items()}
 
     # ------------------------------------------------------------------ the named-state fills
+    def _joint_entry(self, source: str, q: np.ndarray, qd: np.ndarray, torques: np.ndarray) -> np.ndarray | None:
+        """A joint-space entry of either fill, by its source name (None: not a joint-space source)."""
+        if source == "joint_pos":
+            return q
+        if source == "joint_vel":
+            return qd
+        if source == "joint_pos_rel":
+            return q - self.default_joint_pos
+        if source == "joint_limit_violation":
+            return np.maximum(self._soft_lo - q, 0.0) + np.maximum(q - self._soft_hi, 0.0)
+        if source == "torques":
+            return torques
+        return None
+
     def _fill_joints(self, rows: np.ndarray | slice, raw: JointReadout) -> None:
         """The articulated fill: each entry from the readout array its ``source`` names (see lapp_cli.state)."""
-        s, q = self._np, raw.q
-        for name, var in self.family.items():
+        s = self._np
+        for name in s:
+            var = self.family[name]
             src = var.source
-            if src in ("", "step"):  # actions, last_actions, joint_acc, time: the step bookkeeping keeps them
+            if src == "step":  # actions, last_actions, joint_acc, time: the step bookkeeping keeps them
                 continue
-            if src == "joint_pos":
-                s[name][rows] = q
-            elif src == "joint_vel":
-                s[name][rows] = raw.qd
-            elif src == "joint_pos_rel":
-                s[name][rows] = q - self.default_joint_pos
-            elif src == "torques":
-                s[name][rows] = raw.torques
-            elif src == "joint_limit_violation":
-                s[name][rows] = np.maximum(self._soft_lo - q, 0.0) + np.maximum(q - self._soft_hi, 0.0)
-            elif src == "site_pos":
-                s[name][rows] = raw.sites[var.target]
-            elif src == "entity_pos":
-                s[name][rows] = raw.entities[var.target]
-            elif src == "site_to_entity":  # target = "site>entity": the vector from the site to the entity
+            value = self._joint_entry(src, raw.q, raw.qd, raw.torques)
+            if value is None and src == "site_pos":
+                value = raw.sites[var.target]
+            elif value is None and src == "entity_pos":
+                value = raw.entities[var.target]
+            elif value is None:  # site_to_entity, target = "site>entity": the vector from the site to the entity
                 site, _, entity = var.target.partition(">")
-                s[name][rows] = raw.entities[entity] - raw.sites[site]
+                value = raw.entities[entity] - raw.sites[site]
+            s[name][rows] = value
 
     def _fill(self, rows: np.ndarray | slice, raw: RawReadout) -> None:
-        """Instantaneous entries of the state for ``rows`` from the simulator's raw readout."""
+        """The legged fill: the instantaneous entries of the state for ``rows`` from the simulator's raw
+        readout; entries the task does not read (not allocated) are not computed."""
         s, quat, pos = self._np, raw.base_quat, raw.base_pos
-        s["base_pos"][rows] = pos
-        s["base_lin_vel_world"][rows] = raw.lin_vel_world
-        s["base_lin_vel"][rows] = rotate_inverse(quat, raw.lin_vel_world)
-        s["base_ang_vel"][rows] = raw.ang_vel_body
-        s["base_ang_vel_world"][rows] = raw.ang_vel_world
-        s["projected_gravity"][rows] = gravity_in_body(quat)
-        s["base_rpy"][rows] = rpy(quat)
-        ground = self.terrain.height(pos[:, 0], pos[:, 1])
-        s["ground_height"][rows, 0] = ground
-        s["base_height"][rows, 0] = pos[:, 2] - ground
+
+        def put(name: str, value: Callable[[], Any]) -> None:
+            if name in s:
+                s[name][rows] = value()
+
+        put("base_pos", lambda: pos)
+        put("base_lin_vel_world", lambda: raw.lin_vel_world)
+        put("base_lin_vel", lambda: rotate_inverse(quat, raw.lin_vel_world))
+        put("base_ang_vel", lambda: raw.ang_vel_body)
+        put("base_ang_vel_world", lambda: raw.ang_vel_world)
+        put("projected_gravity", lambda: gravity_in_body(quat))
+        put("base_rpy", lambda: rpy(quat))
+        if "ground_height" in s or "base_height" in s:
+            ground = self.terrain.height(pos[:, 0], pos[:, 1])
+            put("ground_height", lambda: ground[:, None])
+            put("base_height", lambda: (pos[:, 2] - ground)[:, None])
 
         contact = norm3(raw.foot_force) > CONTACT_FORCE
-        s["feet_contact_forces"][rows] = raw.foot_force
-        s["feet_contacts"][rows] = contact
+        put("feet_contact_forces", lambda: raw.foot_force)
+        put("feet_contacts", lambda: contact)
         r, foot_pos, foot_vel, foot_ang = self._foot_radius, raw.foot_pos, raw.foot_vel, raw.foot_ang
-        bottom = foot_pos[:, :, 2] - r
-        s["feet_heights"][rows] = bottom - self.terrain.height(foot_pos[:, :, 0], foot_pos[:, :, 1])
+        put("feet_heights", lambda: foot_pos[:, :, 2] - r - self.terrain.height(foot_pos[:, :, 0], foot_pos[:, :, 1]))
         # velocity of the sphere's lowest point: v + w x (0, 0, -r)
-        slip_x = foot_vel[:, :, 0] - r * foot_ang[:, :, 1]
-        slip_y = foot_vel[:, :, 1] + r * foot_ang[:, :, 0]
-        s["feet_slip_speed"][rows] = np.hypot(slip_x, slip_y) * contact
+        put("feet_slip_speed", lambda: np.hypot(foot_vel[:, :, 0] - r * foot_ang[:, :, 1],
+                                                foot_vel[:, :, 1] + r * foot_ang[:, :, 0]) * contact)
+        for name in ("joint_pos", "joint_vel", "joint_pos_rel", "joint_limit_violation", "torques"):
+            put(name, lambda name=name: self._joint_entry(name, raw.q, raw.qd, raw.torques))  # type: ignore[misc]
+        put("base_contact", lambda: (norm3(raw.base_forces) > CONTACT_FORCE).any(axis=1)[:, None])
 
-        q = raw.q
-        s["joint_pos"][rows] = q
-        s["joint_vel"][rows] = raw.qd
-        s["joint_pos_rel"][rows] = q - self.default_joint_pos
-        s["joint_limit_violation"][rows] = (np.maximum(self._soft_lo - q, 0.0)
-                                            + np.maximum(q - self._soft_hi, 0.0))
-        s["torques"][rows] = raw.torques
-        s["base_contact"][rows, 0] = (norm3(raw.base_forces) > CONTACT_FORCE).any(axis=1)
-        hit = norm3(raw.collision_forces) > COLLISION_FORCE
-        if raw.collision_member is not None:
-            hit = (hit.astype(np.float32) @ raw.collision_member) > 0
-        s["collisions"][rows, 0] = hit.sum(axis=1)
+        def collisions() -> np.ndarray:
+            hit = norm3(raw.collision_forces) > COLLISION_FORCE
+            if raw.collision_member is not None:
+                hit = (hit.astype(np.float32) @ raw.collision_member) > 0
+            return hit.sum(axis=1)[:, None]
+
+        put("collisions", collisions)

@@ -9,6 +9,7 @@ its clients) stays in that backend's own test file.
 
 from __future__ import annotations
 
+import inspect
 import math
 import sys
 from collections.abc import Callable, Iterator
@@ -83,9 +84,11 @@ def make(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch,
     cls = load_backend_class(name)
     built: list[Any] = []
 
-    def build(sim: SimSpec) -> Any:
-        built.append(cls(sim))
+    def build(sim: SimSpec, **kwargs: Any) -> Any:
+        built.append(cls(sim, **kwargs))
         return built[-1]
+
+    build.cls = cls  # type: ignore[attr-defined]
 
     build.backend_name = name  # type: ignore[attr-defined]
     yield build
@@ -301,6 +304,25 @@ def test_the_same_seed_gives_the_same_episodes(make: Callable[..., Any]) -> None
         assert torch.equal(a.state[name], b.state[name]), name
     other = make(_random_spec(3).model_copy(update={"seed": 4}))
     assert not torch.equal(a.state["command"], other.state["command"])
+
+
+def test_a_backend_told_what_the_task_reads_keeps_only_that_with_the_same_values(make: Callable[..., Any]) -> None:
+    if "reads" not in inspect.signature(make.cls).parameters:  # type: ignore[attr-defined]
+        pytest.skip("this backend fills every entry (the protocol's reads is optional)")
+    reads = ["joint_pos", "feet_last_air_time", "base_height_max"]
+    full, part = make(_random_spec(3)), make(_random_spec(3), reads=reads)
+    kept = GO2_STATE.closure(reads)
+    assert set(part.state) == set(kept) == {"joint_pos", "feet_last_air_time", "feet_air_time", "feet_touchdown",
+                                            "feet_contacts", "base_height_max", "base_height", "actions",
+                                            "command"}
+    torch.manual_seed(0)
+    for _ in range(20):
+        action = torch.randn(3, 12) * 0.5
+        done = full.step(action).dones
+        assert torch.equal(part.step(action).dones, done)
+        full.reset(done), part.reset(done)
+        for name in kept:
+            assert torch.equal(part.state[name], full.state[name]), name
 
 
 def test_an_injected_nan_resets_exactly_that_env(make: Callable[..., Any]) -> None:

@@ -13,6 +13,7 @@ in ``state`` are current; contact forces and ``torques`` are those of the last p
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 from typing import TYPE_CHECKING, Any
 
 import mujoco
@@ -44,16 +45,16 @@ def available_cores() -> int:
 class MujocoBackend(BackendCore):
     """The legged family's MuJoCo backend; a robot given as an MJCF file gets ``ArticulatedBackend`` instead."""
 
-    def __new__(cls, sim: SimSpec, device: str = "cpu") -> MujocoBackend:
+    def __new__(cls, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> MujocoBackend:
         if cls is MujocoBackend and resolve_robot(sim.robot).mjcf is not None:
             from lapp_backends.mujoco.articulated import ArticulatedBackend
 
             return super().__new__(ArticulatedBackend)
         return super().__new__(cls)
 
-    def __init__(self, sim: SimSpec, device: str = "cpu") -> None:
+    def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
         self._require_cpu(device, "MuJoCo")
-        self._setup_core(sim, resolve_robot(sim.robot))
+        self._setup_core(sim, resolve_robot(sim.robot), reads)
         self.model = self._compile()
         self.nthread = sim.solver.nthread or available_cores()
         self.batch = mj_batch.Batch(self.model, self.num_envs, nthread=self.nthread, persistent=True)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -110,10 +111,11 @@ class Layout:
 
 
 class PybulletBackend(BackendCore):
-    def __init__(self, sim: SimSpec, device: str = "cpu", robots_per_client: int | None = None) -> None:
+    def __init__(self, sim: SimSpec, device: str = "cpu", robots_per_client: int | None = None,
+                 reads: Collection[str] | None = None) -> None:
         self._require_cpu(device, "PyBullet")
         check_supported(sim)
-        self._setup_core(sim, load_robot(sim.robot))
+        self._setup_core(sim, load_robot(sim.robot), reads)
         per = robots_per_client or min(self.terrain.num_tiles, MAX_ROBOTS_PER_CLIENT)
         self.robots_per_client = max(1, min(per, self.num_envs))
         self.urdf = build_urdf(self.robot)
@@ -150,6 +152,7 @@ class PybulletBackend(BackendCore):
         self._target = np.tile(self.default_joint_pos, (n, 1))
         self._tau = np.zeros((n, self.num_actions))
         self._nan = np.zeros(n, dtype=bool)  # a non-finite state was caught during this policy step
+        self._calm = np.ones(n, dtype=bool)  # every speed of the last readout below MAX_SPEED
 
     # ------------------------------------------------------------------ clients and robots
     def _build_client(self, k: int) -> int:
@@ -211,7 +214,6 @@ class PybulletBackend(BackendCore):
         self._start_episodes(rows)
 
     def step(self, actions: torch.Tensor) -> StepResult:
-        s = self._np
         self._begin_step(actions)
         self._push()
 
@@ -222,9 +224,7 @@ class PybulletBackend(BackendCore):
         finite = self._read(everyone, contacts=True)
         if not finite.all():
             self._park(np.flatnonzero(~finite))
-        with np.errstate(invalid="ignore"):
-            speed = np.concatenate([s["base_lin_vel_world"], s["base_ang_vel"], s["joint_vel"]], axis=1)
-            failed = self._nan | ~finite | ~(np.abs(speed).max(axis=1) < MAX_SPEED)
+        failed = self._nan | ~finite | ~self._calm
         return self._finish_step(failed)
 
     def close(self) -> None:
@@ -368,6 +368,8 @@ class PybulletBackend(BackendCore):
             ang_w = raw["ang"]
             lin_w = lay.inertial.origin_velocity(raw["com_vel"], ang_w, quat)
             ang_b = rotate_inverse(quat, ang_w)
+            speed = np.concatenate([lin_w, ang_b, qd], axis=1).astype(np.float32)  # as the state holds them
+            self._calm[rows] = np.abs(speed).max(axis=1) < MAX_SPEED
         self._fill(rows, RawReadout(
             base_pos=pos, base_quat=quat, lin_vel_world=lin_w, ang_vel_body=ang_b, ang_vel_world=ang_w,
             foot_pos=raw["foot_pos"], foot_vel=raw["foot_vel"], foot_ang=raw["foot_ang"],

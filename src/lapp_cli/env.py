@@ -13,8 +13,9 @@ that device, so nothing is copied to the host and back on the step path; actions
 
 from __future__ import annotations
 
+import inspect
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -26,6 +27,24 @@ if TYPE_CHECKING:
     from torch import Tensor
 
     from lapp_cli.spec.models import TaskSpec
+
+
+def task_reads(spec: TaskSpec) -> list[str]:
+    """Every state entry a training run of ``spec`` reads: observations, env-reward terms, the LLM's and
+    the predictor's variables, the scripted teacher's metrics, the terminations and the action."""
+    from lapp_cli.rewards import REWARD_TERMS
+    from lapp_cli.segments import capture_names
+    from lapp_cli.spec.models import TERMINATION_READS
+    from lapp_cli.state import schema_for
+
+    obs = spec.observation
+    names = [t.name for t in (*obs.policy, *(obs.critic or []))] + capture_names(spec)
+    for term in spec.reward:
+        names += REWARD_TERMS.get(term).requires
+    term, family = spec.sim.termination, schema_for(spec.sim.robot)  # a condition applies where the family has it
+    names += [needs for key, needs in TERMINATION_READS.items()
+              if getattr(term, key) not in (None, False) and needs in family]
+    return list(dict.fromkeys([*names, "actions"]))
 
 
 def backend_device(backend: Any) -> torch.device:
@@ -57,9 +76,11 @@ class EnvStep:
 
 class TaskEnv:
     def __init__(self, spec: TaskSpec, device: str | None = None, obs_noise: bool = True,
-                 backend_factory: Callable[..., Any] | None = None) -> None:
+                 backend_factory: Callable[..., Any] | None = None, reads: Collection[str] | None = None) -> None:
         """``device``: None takes the backend's; a device given must be the backend's (``ValueError`` if
-        not: move tensors to another device above the env, as ``LappVecEnv`` does for the policy)."""
+        not: move tensors to another device above the env, as ``LappVecEnv`` does for the policy).
+        ``reads``: the state entries the backend keeps and fills (``task_reads(spec)`` for training; None:
+        all of the robot family's, as evaluation wants)."""
         import torch
         from lapp_backends import load_backend_class
 
@@ -68,7 +89,10 @@ class TaskEnv:
         self.spec = spec
         self.schema = schema_for(spec.sim.robot)  # the robot family's named state
         factory = backend_factory or load_backend_class(spec.sim.backend)
-        self.backend = factory(spec.sim) if device is None else factory(spec.sim, device=device)
+        kwargs: dict[str, Any] = {} if device is None else {"device": device}
+        if reads is not None and "reads" in inspect.signature(factory).parameters:
+            kwargs["reads"] = reads  # a backend that does not take it fills everything: the same values
+        self.backend = factory(spec.sim, **kwargs)
         self.device = backend_device(self.backend)
         if device is not None and torch.device(device) != self.device:
             self.backend.close()

@@ -14,7 +14,8 @@ Importing this module stays cheap (no torch, no simulator).
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator, Mapping
+import math
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,13 +51,11 @@ class StateVar:
     labels: tuple[str, ...] = ()  # names of the components along the last axis, when meaningful
     source: str = ""  # what a generic fill reads it from (e.g. "joint_pos", "site_pos"); "" = the family's fill
     target: str = ""  # the site or entity a source reads, when it reads one
+    needs: tuple[str, ...] = ()  # entries the backend must also keep to fill this one (its step history)
 
     @property
     def size(self) -> int:
-        n = 1
-        for d in self.shape:
-            n *= d
-        return n
+        return math.prod(self.shape)
 
 
 @dataclass(frozen=True)
@@ -93,6 +92,21 @@ class Family(Mapping[str, StateVar]):
 
     def __hash__(self) -> int:
         return hash((self.name, str(self.source)))
+
+    def closure(self, reads: Iterable[str] | None) -> list[str]:
+        """The entries a backend keeps for a task that reads ``reads`` (None: all): those, what they need to be
+        filled, ``actions`` and the ``command`` where the family has one (its draws share each env's random
+        stream with the spawns: skipping them would change every later episode); in schema order.  Unknown
+        names raise ``KeyError``."""
+        if reads is None:
+            return list(self.variables)
+        todo, keep = [*reads, "actions", *(["command"] if "command" in self.variables else [])], set()
+        while todo:
+            name = todo.pop()
+            if name not in keep:
+                keep.add(self.describe(name).name)
+                todo += self.variables[name].needs
+        return [n for n in self.variables if n in keep]
 
     def describe(self, name: str) -> StateVar:
         """The entry for ``name``, or ``KeyError`` naming the family and its known names."""
@@ -138,7 +152,8 @@ def parse_family(data: Mapping[str, Any], groups: Mapping[str, tuple[str, ...]],
                 labels = groups[labels]
             variables[name] = StateVar(
                 name, shape, str(table["unit"]), str(table["frame"]), str(table["description"]).format(**subst),
-                tuple(str(x) for x in labels), str(table.get("source", "")), str(table.get("target", "")))
+                tuple(str(x) for x in labels), str(table.get("source", "")), str(table.get("target", "")),
+                tuple(str(x) for x in table.get("needs", ())))
         except KeyError as exc:
             raise FamilyFileError(f"{where}: missing key {exc.args[0]!r} (each entry needs shape, unit, frame, "
                                   "description)") from None
@@ -154,6 +169,10 @@ def parse_family(data: Mapping[str, Any], groups: Mapping[str, tuple[str, ...]],
         raise FamilyFileError(f"{path}: family.fill must be one of {', '.join(FILLS)}, not {fill!r}")
     if "actions" not in variables:
         raise FamilyFileError(f"{path}: every family declares state.actions (the policy's output, per joint)")
+    for var in variables.values():
+        unknown = [n for n in var.needs if n not in variables]
+        if unknown:
+            raise FamilyFileError(f"{path}: state.{var.name}.needs names unknown entries {unknown}")
     if fill == "articulated":
         for var in variables.values():
             _check_source(var, entities, path)

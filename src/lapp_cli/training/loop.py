@@ -49,7 +49,7 @@ class Trainer:
                  log: Callable[[str], None] = print) -> None:
         from rsl_rl.runners import OnPolicyRunner
 
-        from lapp_cli.env import TaskEnv
+        from lapp_cli.env import TaskEnv, task_reads
         from lapp_cli.training.ppo_config import rsl_rl_config
         from lapp_cli.training.preference import PreferenceListener, SegmentListener
         from lapp_cli.training.vecenv import LappVecEnv
@@ -60,7 +60,8 @@ class Trainer:
         torch.manual_seed(spec.sim.seed)
         random.seed(spec.sim.seed)
         self.device = spec.train.device
-        self.env = TaskEnv(spec)  # on the backend's device; the VecEnv moves tensors to the PPO device
+        # on the backend's device (the VecEnv moves tensors to the PPO device), keeping only what the task reads
+        self.env = TaskEnv(spec, reads=task_reads(spec))
         self.pref_enabled = spec.preference.enabled
         self.pref_listener: PreferenceListener | None = None
         self.buffer = None
