@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -60,6 +61,15 @@ def update_previous_step_entries(state: dict[str, Tensor], last_joint_vel: Tenso
         update_feet_air(state, last_contact, dt)
     if "base_height_max" in state:
         torch.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
+    if "base_pitch_unwrapped" in state:  # the step's change of pitch, taken the short way round
+        turn = pitch_angle(state["projected_gravity"]) - state["base_pitch_unwrapped"][:, 0]
+        state["base_pitch_unwrapped"][:, 0] += torch.remainder(turn + math.pi, 2 * math.pi) - math.pi
+
+
+def pitch_angle(gravity: Tensor) -> Tensor:
+    """Pitch about the body y axis in (-pi, pi] from projected gravity (sin p, ., -cos p); unlike the ZYX Euler
+    pitch it runs on through 90 degrees, as a flip does."""
+    return torch.atan2(gravity[:, 0], -gravity[:, 2])
 
 
 def terminated(termination: TerminationSpec, state: dict[str, Tensor]) -> Tensor:
@@ -142,6 +152,8 @@ def start_episodes(state: dict[str, Tensor], rows: Tensor, last_joint_vel: Tenso
             state[name][rows] = state[source][rows]
     if "base_height_max" in state:
         state["base_height_max"][rows] = state["base_height"][rows]
+    if "base_pitch_unwrapped" in state:
+        state["base_pitch_unwrapped"][rows, 0] = pitch_angle(state["projected_gravity"][rows])
     if "joint_vel" in state:
         last_joint_vel[rows] = state["joint_vel"][rows]
     if "feet_contacts" in state:
@@ -186,8 +198,6 @@ def ground_height_tensor(terrain: Terrain, x: Any, y: Any) -> Any:
     return torch.from_numpy(h.astype(np.float32)).to(x.device)
 
 
-CONTACT_FORCE = 1.0  # N: a foot / the base touches the ground above this force
-COLLISION_FORCE = 0.1  # N: a thigh / calf counts as a collision above this force
 MAX_SPEED = 500.0  # m/s or rad/s: any velocity beyond is an exploded simulation
 
 
@@ -219,8 +229,8 @@ class RawReadout:
     q: np.ndarray  # (n, joints)
     qd: np.ndarray  # (n, joints)
     torques: np.ndarray  # (n, joints)
-    base_forces: np.ndarray  # (n, k, 3): any of them above CONTACT_FORCE is a base contact
-    collision_forces: np.ndarray  # (n, m, 3): penalised-body contacts, above COLLISION_FORCE
+    base_forces: np.ndarray  # (n, k, 3): any of them above sim.contact.body_force is a base contact
+    collision_forces: np.ndarray  # (n, m, 3): penalised-body contacts, above sim.contact.collision_force
     collision_member: np.ndarray | None = None  # (m, bodies): which body each force belongs to (None: its own)
 
 
@@ -420,7 +430,9 @@ class BackendCore:
             put("ground_height", lambda: ground[:, None])
             put("base_height", lambda: (pos[:, 2] - ground)[:, None])
 
-        contact = norm3(raw.foot_force) > CONTACT_FORCE
+        c = self.sim.contact
+        foot = raw.foot_force[:, :, 2] if c.foot_contact == "vertical" else norm3(raw.foot_force)
+        contact = foot > c.foot_force
         put("feet_contact_forces", lambda: raw.foot_force)
         put("feet_contacts", lambda: contact)
         r, foot_pos, foot_vel, foot_ang = self._foot_radius, raw.foot_pos, raw.foot_vel, raw.foot_ang
@@ -430,10 +442,10 @@ class BackendCore:
                                                 foot_vel[:, :, 1] + r * foot_ang[:, :, 0]) * contact)
         for name in ("joint_pos", "joint_vel", "joint_pos_rel", "joint_limit_violation", "torques"):
             put(name, lambda name=name: self._joint_entry(name, raw.q, raw.qd, raw.torques))  # type: ignore[misc]
-        put("base_contact", lambda: (norm3(raw.base_forces) > CONTACT_FORCE).any(axis=1)[:, None])
+        put("base_contact", lambda: (norm3(raw.base_forces) > c.body_force).any(axis=1)[:, None])
 
         def collisions() -> np.ndarray:
-            hit = norm3(raw.collision_forces) > COLLISION_FORCE
+            hit = norm3(raw.collision_forces) > c.collision_force
             if raw.collision_member is not None:
                 hit = (hit.astype(np.float32) @ raw.collision_member) > 0
             return hit.sum(axis=1)[:, None]

@@ -120,14 +120,15 @@ def test_summary_of_known_gaits_and_velocities(plane) -> None:
 
 
 def test_gait_rows_per_foot(plane) -> None:
-    # FL down 3 of every 4 steps; FR always down; RL never; RR alternates.  Slip 0.05 m/s on the ground.
-    pattern = [[1, 1, 0, 1], [1, 1, 0, 0], [1, 1, 0, 1], [0, 1, 0, 0]]
+    # FL down 2 of every 4 steps; FR always down; RL never; RR alternates step by step.  Slip 0.05 m/s down.
+    pattern = [[1, 1, 0, 1], [1, 1, 0, 0], [0, 1, 0, 1], [0, 1, 0, 0]]
     eps = em.Episodes([episode(100, pattern, slip=0.05)], np.array([False]), DT)
     out = em.summarize(["gait"], eps, plane)
-    assert [out[f"contact_fraction_{f}"]["mean"] for f in ("FL", "FR", "RL", "RR")] == [0.75, 1.0, 0.0, 0.5]
-    # touch-downs in 2 s: FL 24 (one per cycle after the first), FR 0, RL 0, RR 49
+    assert [out[f"contact_fraction_{f}"]["mean"] for f in ("FL", "FR", "RL", "RR")] == [0.5, 1.0, 0.0, 0.5]
+    # touch-downs in 2 s: FL 24 (one per cycle after the first), FR 0, RL 0; RR's one-step lifts are contact
+    # flicker, not flights, as the backends' two-step filter counts them (49 raw 0 -> 1 transitions)
     np.testing.assert_allclose([out[f"touchdown_rate_{f}"]["mean"] for f in ("FL", "FR", "RL", "RR")],
-                               [24 / 2.0, 0.0, 0.0, 49 / 2.0])
+                               [24 / 2.0, 0.0, 0.0, 0.0])
     np.testing.assert_allclose([out[f"foot_slip_{f}"]["mean"] for f in ("FL", "FR", "RR")], 0.05, rtol=1e-6)
     assert out["foot_slip_RL"]["mean"] == 0.0  # never in contact: nothing to slip
     np.testing.assert_allclose(out["foot_slip"]["mean"], 0.05, rtol=1e-6)
@@ -235,3 +236,34 @@ def test_frame_writers_round_trip(tmp_path) -> None:
     reader.close()
     assert len(decoded) == 8 and decoded[0].shape == (48, 64, 3)
     assert np.abs(decoded[5].astype(int) - shots[5]).mean() < 12  # lossy, but the same picture
+
+
+def test_touchdowns_are_counted_as_the_backend_counts_them() -> None:
+    """cadence / touchdown_rate filter contact over two steps as the backends' feet_touchdown does: on a real
+    MuJoCo rollout the counts agree, up to the segment's first step (whose previous step it cannot see)."""
+    from lapp_cli.env import TaskEnv
+
+    spec = load_task(TASKS / "plane.toml", ["sim.num_envs=6", "sim.seed=3", "sim.commands.lin_vel_x=[0.0, 0.0]"])
+    env = TaskEnv(spec, obs_noise=False)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        contacts, touchdowns = [env.state["feet_contacts"].clone()], [env.state["feet_touchdown"].clone()]
+        for k in range(150):  # a noisy open-loop trot: feet lift, land and flicker
+            phase = torch.tensor([math.sin(0.6 * k), math.sin(0.6 * k + math.pi)])
+            action = torch.zeros(6, 12)
+            action[:, 1::3] = 1.2 * phase.repeat(2)[None, :] + 0.4 * torch.randn(6, 4, generator=gen)
+            step = env.step(action)
+            assert not step.dones.any()
+            contacts.append(env.state["feet_contacts"].clone())
+            touchdowns.append(env.state["feet_touchdown"].clone())
+    finally:
+        env.close()
+    seg = {"feet_contacts": torch.stack(contacts, 1).numpy()}  # (envs, T, 4)
+    counted = np.stack([METRICS.get("touchdown_rate").fn(seg, DT, foot=f) for f in ("FL", "FR", "RL", "RR")], 1)
+    counted *= seg["feet_contacts"].shape[1] * DT  # back to counts
+    backend = torch.stack(touchdowns, 1)[:, 1:].sum(1).numpy()
+    assert backend.sum() > 50  # the feet do step
+    extra = counted - backend
+    assert ((extra >= -1e-6) & (extra <= 1 + 1e-6)).all(), (counted, backend)
+    raw = ((seg["feet_contacts"][:, 1:] > 0.5) & (seg["feet_contacts"][:, :-1] < 0.5)).sum(1)
+    assert (raw >= counted - 1e-6).all()

@@ -35,6 +35,11 @@ def problems(path: Path, overrides: list[str] | None = None) -> list[tuple[str |
     return [(p.file, p.key, p.message) for p in err.value.problems]
 
 
+ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("prompt", "adaptive_template"): None,
+               ("preference", "attention"): "banded", ("ppo", "scale_by_dt"): True,
+               ("sim", "contact"): models.ContactSpec().model_dump(mode="json")}
+
+
 def joint_pose(overrides: dict[str, float]) -> dict[str, float]:
     """The Go2's joint angles a default_joint_pos table gives (groups or joints over the robot's own pose)."""
     return default_joint_angles(load_robot("go2"), overrides)
@@ -47,6 +52,8 @@ def consumer_view(spec: TaskSpec) -> dict[str, typing.Any]:
     rest["task"].pop("replace"), rest["task"].pop("extends"), rest.pop("observation"), rest.pop("eval")
     assert rest["task"].pop("plugins") == []  # a field added after the snapshot; no shipped task uses it
     assert rest["sim"].pop("entities") == {}  # added later too: the legged family has no scene entities
+    for (section, key), default in ADDED_LATER.items():  # fields added after the snapshot, at their defaults
+        assert rest[section].pop(key) == default, (section, key)
     rest["sim"]["init"]["default_joint_pos"] = joint_pose(rest["sim"]["init"]["default_joint_pos"])
     rest["teacher"].pop("criteria")
     for key in ("llm", "predictor", "predictor_components"):
@@ -75,7 +82,10 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
     old = json.loads(json.dumps(SNAPSHOT[name]))
     init = old["rest"]["sim"]["init"]  # the snapshot's pose is by the joint groups the spec then required
     init["default_joint_pos"] = joint_pose(init["default_joint_pos"])
-    assert consumer_view(load_task(TASKS / f"{name}.toml")) == old
+    view = consumer_view(load_task(TASKS / f"{name}.toml"))
+    if name == "backflip":  # shown to the LLM on purpose since: the pitch counted through full turns
+        view["llm"] = [v for v in view["llm"] if v[0] != "base_pitch_unwrapped"]
+    assert view == old
 
 
 def test_shipped_variants_use_no_old_lists_and_no_wide_replace() -> None:

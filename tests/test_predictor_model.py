@@ -22,8 +22,8 @@ torch.set_num_threads(1)
 
 
 def random_reward(seq_len: int, layers: int, dim: int = 5, members: int = 2, kind: str = "transformer",
-                  seed: int = 0) -> PreferenceReward:
-    cfg = NetConfig(kind, dim, seq_len, layers, 16, 4, (12, 12))
+                  seed: int = 0, attention: str = "banded") -> PreferenceReward:
+    cfg = NetConfig(kind, dim, seq_len, layers, 16, 4, (12, 12), attention)
     params = init_params(cfg, [torch.Generator().manual_seed(seed + i) for i in range(members)])
     # larger weights than the init so that every block visibly matters
     params = {k: v * 8 if k.endswith(".w") and "ln" not in k else v for k, v in params.items()}
@@ -70,6 +70,62 @@ def naive_window_reward(r: PreferenceReward, window: torch.Tensor) -> torch.Tens
     return torch.stack(out).mean()
 
 
+def naive_paper_window_reward(r: PreferenceReward, window: torch.Tensor) -> torch.Tensor:
+    """Independent reference of the paper's network: one window (L, D), sinusoidal positions 0 .. L-1 added
+    to the embedded inputs, causal attention over the whole window in every block, explicit loops."""
+    cfg, L = r.config, window.shape[0]
+    e, heads = cfg.embed_dim, cfg.heads
+    hd = e // heads
+
+    def ln(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
+        y = (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-5)
+        return y * r.params[f"{name}.w"][m, 0] + r.params[f"{name}.b"][m, 0]
+
+    def lin(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
+        return x @ r.params[f"{name}.w"][m] + r.params[f"{name}.b"][m, 0]
+
+    position = torch.zeros(L, e)
+    for pos in range(L):
+        for i in range(e):
+            angle = pos / 10000.0 ** ((i - i % 2) / e)
+            position[pos, i] = math.sin(angle) if i % 2 == 0 else math.cos(angle)
+    out = []
+    for m in range(r.num_members):
+        h = lin(window, "embed", m) + position
+        for k in range(cfg.layers):
+            q, key, v = lin(ln(h, f"{k}.ln1", m), f"{k}.qkv", m).split(e, dim=-1)
+            att = torch.zeros(L, e)
+            for i in range(L):
+                for hh in range(heads):
+                    sl = slice(hh * hd, (hh + 1) * hd)
+                    s = torch.stack([q[i, sl] @ key[j, sl] for j in range(i + 1)]) / math.sqrt(hd)
+                    att[i, sl] = (s.softmax(0)[:, None] * v[: i + 1, sl]).sum(0)
+            h = h + lin(att, f"{k}.proj", m)
+            a = ln(h, f"{k}.ln2", m)
+            h = h + lin(torch.nn.functional.gelu(lin(a, f"{k}.fc", m)), f"{k}.out", m)
+        out.append(lin(ln(h, "lnf", m), "head", m)[-1, 0])
+    return torch.stack(out).mean()
+
+
+@pytest.mark.parametrize(("seq_len", "layers"), [(8, 3), (5, 6), (8, 1), (1, 2)])
+def test_the_paper_window_network_equals_each_window_in_a_loop(seq_len: int, layers: int) -> None:
+    """attention = "window": one batched call over every window of every segment gives, for each step, the
+    naive loop over that step's own zero-padded window (the padding included)."""
+    r = random_reward(seq_len, layers, attention="window")
+    feats = torch.randn(2, 11, 5, generator=torch.Generator().manual_seed(3))
+    batched = r.segment_rewards(feats)
+    assert batched.shape == (2, 11)
+    x = r.normalise(feats)
+    for b in range(2):
+        padded = torch.cat([torch.zeros(seq_len - 1, 5), x[b]])
+        for t in range(11):
+            ref = naive_paper_window_reward(r, padded[t:t + seq_len])
+            assert torch.allclose(batched[b, t], ref, atol=2e-5, rtol=1e-4), (b, t)
+    banded = random_reward(seq_len, layers)  # same weights, the other function class
+    if seq_len > 1:
+        assert not torch.allclose(banded.segment_rewards(feats), batched, atol=1e-3)
+
+
 @pytest.mark.parametrize(("seq_len", "layers"), [(8, 3), (5, 6), (8, 1)])
 def test_one_banded_pass_equals_each_window_on_its_own(seq_len: int, layers: int) -> None:
     r = random_reward(seq_len, layers)
@@ -100,10 +156,11 @@ def test_reward_sees_exactly_the_last_seq_len_steps() -> None:
         assert change > 1e-12 if back < 8 else change == 0, back
 
 
-@pytest.mark.parametrize(("seq_len", "layers", "kind"), [(8, 6, "transformer"), (6, 2, "transformer"),
-                                                         (1, 2, "transformer"), (1, 2, "mlp")])
-def test_stream_and_windows_match_the_segment_pass(seq_len: int, layers: int, kind: str) -> None:
-    r = random_reward(seq_len, layers, kind=kind)
+@pytest.mark.parametrize(("seq_len", "layers", "kind", "attention"), [
+    (8, 6, "transformer", "banded"), (6, 2, "transformer", "banded"), (1, 2, "transformer", "banded"),
+    (1, 2, "mlp", "banded"), (8, 6, "transformer", "window"), (6, 2, "transformer", "window")])
+def test_stream_and_windows_match_the_segment_pass(seq_len: int, layers: int, kind: str, attention: str) -> None:
+    r = random_reward(seq_len, layers, kind=kind, attention=attention)
     n, steps = 3, 14
     feats = torch.randn(n, steps, 5, generator=torch.Generator().manual_seed(5))
     starts = {0: [0], 1: [0, 6], 2: [0, 3, 4]}  # episode starts per env (resets before these steps)

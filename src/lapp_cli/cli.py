@@ -159,9 +159,11 @@ def train(
     resume: Annotated[str | None, typer.Option(help="Continue a run: its folder, or 'latest'.")] = None,
     no_preference: Annotated[bool, typer.Option("--no-preference", help="PPO baseline: no labeller, no "
                                                 "predictor (preference.enabled = false).")] = False,
+    paper: Annotated[bool, typer.Option("--paper", help="The paper's method exactly (task.profile = "
+                                        "\"paper\"; README: Fidelity); --set still wins.")] = False,
 ) -> None:
     """Train a policy: collect -> label -> fit -> PPO, with checkpoints you can --resume."""
-    overrides = list(set_ or [])
+    overrides = [*(['task.profile="paper"'] if paper else []), *(set_ or [])]
     for key, value in (("sim.seed", seed), ("sim.num_envs", num_envs), ("train.iterations", iterations),
                        ("llm.labeller", llm), ("train.device", device), ("train.run_dir", run_dir)):
         if value is not None:
@@ -185,6 +187,8 @@ def label(
                                                 "to --out (for offline labelling).")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override KEY=VALUE (TOML value).")] = None,
     llm: Annotated[str | None, typer.Option(help="Labeller: scripted, replay:FILE or a litellm model.")] = None,
+    paper: Annotated[bool, typer.Option("--paper", help="The paper's method (task.profile = \"paper\"): "
+                                        "its adaptive-criteria prompts.")] = False,
 ) -> None:
     """Label segment pairs with the task's labeller (or --dry-run to read the prompts before paying).
 
@@ -194,7 +198,8 @@ def label(
     from lapp_cli.spec import load_task
     from lapp_cli.tasks import resolve_task
 
-    overrides = [*(set_ or []), *([f"llm.labeller={_toml_value(llm)}"] if llm else [])]
+    overrides = [*(['task.profile="paper"'] if paper else []), *(set_ or []),
+                 *([f"llm.labeller={_toml_value(llm)}"] if llm else [])]
     spec = load_task(resolve_task(task), overrides)
     if segments is not None and not segments.is_file():
         raise SpecError(segments, "--segments", "file not found")

@@ -52,15 +52,27 @@ def count_tokens(model: str, messages: Sequence[Mapping[str, str]]) -> int:
     return int(import_litellm().token_counter(model=model, messages=list(messages)))
 
 
+def template_name(spec: TaskSpec) -> str:
+    """The template the task's ``prompt.criteria`` picks: ``template`` (staged), or ``adaptive_template``
+    (by default the template's name with ``.adaptive`` before ``.md``)."""
+    prompt = spec.prompt
+    if prompt.criteria == "staged":
+        return prompt.template
+    if prompt.adaptive_template:
+        return prompt.adaptive_template
+    stem, dot, ext = prompt.template.rpartition(".")
+    return f"{stem}.adaptive.{ext}" if dot else f"{prompt.template}.adaptive"
+
+
 def template_path(spec: TaskSpec) -> Path:
-    """The template file named by ``prompt.template``: next to the task file, its parent, the cwd, or
+    """The template file the task uses (``template_name``): next to the task file, its parent, the cwd, or
     the shipped ``prompts/`` folder."""
     from lapp_cli.spec.loader import find_file
 
     source = Path(getattr(spec, "_source", None) or Path.cwd() / "task.toml")
-    found = find_file(spec.prompt.template, source)
+    found = find_file(template_name(spec), source)
     if found is None:
-        raise FileNotFoundError(f"prompt template {spec.prompt.template!r} not found")
+        raise FileNotFoundError(f"prompt template {template_name(spec)!r} not found")
     return found
 
 

@@ -38,9 +38,13 @@ def _select_foot(per_foot: np.ndarray, foot: str) -> np.ndarray:
 
 
 def _touchdowns(seg: Segment) -> np.ndarray:
-    """(B, 4) count of 0 -> 1 contact transitions inside the segment."""
-    c = _contacts(seg)
-    return ((c[:, 1:] > 0.5) & (c[:, :-1] < 0.5)).sum(axis=1).astype(np.float64)
+    """(B, 4) touch-downs inside the segment, counted as the backends count ``feet_touchdown``: on contact
+    filtered over two steps (in contact now or on the step before), so a one-step dropout of a loaded foot
+    is no flight.  A touch-down needs two steps off the ground before it."""
+    c = _contacts(seg) > 0.5
+    filtered = c.copy()
+    filtered[:, 1:] |= c[:, :-1]
+    return (filtered[:, 1:] & ~filtered[:, :-1]).sum(axis=1).astype(np.float64)
 
 
 # --- gait -----------------------------------------------------------------------------------------
@@ -69,7 +73,8 @@ def pronk_sync_error(seg: Segment, dt: float) -> np.ndarray:
 
 @METRICS.register(requires=("feet_contacts",))
 def cadence(seg: Segment, dt: float) -> np.ndarray:
-    """Touch-downs (0 -> 1 contact transitions) per foot per second, averaged over the four feet."""
+    """Touch-downs (on two-step filtered contact, as ``feet_touchdown``) per foot per second, averaged over
+    the four feet."""
     return _touchdowns(seg).mean(axis=1) / (seg["feet_contacts"].shape[1] * dt)
 
 

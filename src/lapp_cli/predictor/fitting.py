@@ -46,7 +46,7 @@ EpochCallback = Callable[[int, int, float, float, bool], None]
 
 def net_config(spec: PreferenceSpec, input_dim: int) -> NetConfig:
     return NetConfig(spec.predictor, input_dim, spec.seq_len, spec.layers, spec.embed_dim, spec.heads,
-                     tuple(spec.mlp_hidden))
+                     tuple(spec.mlp_hidden), spec.attention)
 
 
 def preference_loss(returns: Tensor, labels: Tensor, epsilon: float) -> Tensor:

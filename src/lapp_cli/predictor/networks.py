@@ -16,6 +16,12 @@ offsets only.  Segments are zero-padded (in normalised input space) with L-1 ste
 block drops the leading tokens no later block needs.  L = 1: every lookback is 0, attention reduces to its
 value projection (no mask, no softmax) — the Markovian fast path.
 
+``attention = "window"`` is the paper's network instead (``forward_windows``): the reward of step t is the
+last output of its own zero-padded window of L steps, with sinusoidal positions 0 .. L-1 added to the
+embedded inputs and causal attention over the whole window in every block.  Window-relative positions
+mean no token is shared between windows, so every window is computed on its own: L times the tokens of
+the banded pass, batched into one call for fitting; rollouts cache only the input embeddings.
+
 MLP (ablation): a per-step MLP, Markovian by construction.
 """
 
@@ -42,10 +48,13 @@ class NetConfig:
     embed_dim: int = 128
     heads: int = 8
     mlp_hidden: tuple[int, ...] = field(default_factory=lambda: (256, 256))
+    attention: str = "banded"  # "banded" (one pass, rotary, lookbacks) | "window" (the paper's network)
 
     def __post_init__(self) -> None:
         if self.kind not in ("transformer", "mlp"):
             raise ValueError(f"unknown predictor {self.kind!r}")
+        if self.attention not in ("banded", "window"):
+            raise ValueError(f"unknown attention {self.attention!r}")
         if self.kind == "transformer" and self.embed_dim % self.heads:
             raise ValueError(f"embed_dim ({self.embed_dim}) must be divisible by heads ({self.heads})")
 
@@ -159,6 +168,8 @@ def forward_tokens(p: Params, cfg: NetConfig, x: Tensor) -> Tensor:
             if i < n_layers - 1:
                 h = F.gelu(h)
         return h.reshape(m, b, s)
+    if cfg.attention == "window":
+        return forward_windows(p, cfg, x)
     e, heads = cfg.embed_dim, cfg.heads
     hd = e // heads
     h = _linear(x.reshape(m, b * s, -1), p, "embed")
@@ -289,3 +300,83 @@ class TokenStream:
                 h = h + _linear((w * cv).sum(3).reshape(m, n, e), p, f"{k}.proj")
             h = _mlp_block(h, p, k)
         return _linear(_norm(h, p, "lnf"), p, "head").squeeze(-1)
+
+
+# ---------------------------------------------------------------- the paper's network: one window per reward
+
+def sinusoid_table(length: int, dim: int, device: torch.device | None = None) -> Tensor:
+    """Sinusoidal position encodings (length, dim): sin on even channels, cos on odd ones, as in the original
+    transformer; added to the embedded inputs at window positions 0 .. length - 1."""
+    pos = torch.arange(length, dtype=torch.float64, device=device)[:, None]
+    freq = 10000.0 ** (-torch.arange(0, dim, 2, dtype=torch.float64, device=device) / dim)
+    table = torch.zeros(length, dim, dtype=torch.float64, device=device)
+    table[:, 0::2] = (pos * freq).sin()
+    table[:, 1::2] = (pos * freq[: dim // 2]).cos()
+    return table.float()
+
+
+def _window_blocks(p: Params, cfg: NetConfig, h: Tensor) -> Tensor:
+    """Embedded windows h (M, N, L, e), positions added, through every block with causal attention over the
+    whole window; returns the last token's output (M, N, e).  The last block computes only that token."""
+    m, n, length, e = h.shape
+    heads = cfg.heads
+    hd = e // heads
+    for k in range(cfg.layers):
+        last = k == cfg.layers - 1
+        a = _norm(h.reshape(m, n * length, e), p, f"{k}.ln1")
+        qkv = _linear(a, p, f"{k}.qkv").reshape(m * n, length, 3, heads, hd).permute(2, 0, 3, 1, 4)
+        q, key, v = qkv[0], qkv[1], qkv[2]
+        if last:  # the newest token sees the whole window: no mask needed
+            att = F.scaled_dot_product_attention(q[:, :, -1:], key, v)
+            h = h[:, :, -1:]
+            length = 1
+        else:
+            att = F.scaled_dot_product_attention(q, key, v, is_causal=True)
+        att = att.permute(0, 2, 1, 3).reshape(m, n * length, e)
+        h = h.reshape(m, n * length, e) + _linear(att, p, f"{k}.proj")
+        h = _mlp_block(h, p, k).reshape(m, n, length, e)
+    return h[:, :, -1]
+
+
+def forward_windows(p: Params, cfg: NetConfig, x: Tensor) -> Tensor:
+    """Rewards (M, B, S - (context - 1)) as ``forward_tokens``, with the paper's network: the reward of token
+    j + context - 1 is the last output of the window of tokens j .. j + context - 1 on its own (positions
+    0 .. context - 1, full causal attention in every block).  All windows of all segments are one batch."""
+    m, b, _, d = x.shape
+    length = cfg.context
+    windows = x.unfold(2, length, 1).permute(0, 1, 2, 4, 3)  # (M, B, S - L + 1, L, d), a view
+    n = windows.shape[2]
+    h = _linear(windows.reshape(m, b * n * length, d), p, "embed").reshape(m, b * n, length, -1)
+    h = h + sinusoid_table(length, cfg.embed_dim, x.device)
+    return _linear(_norm(_window_blocks(p, cfg, h), p, "lnf"), p, "head").reshape(m, b, n)
+
+
+class WindowStream:
+    """Rollout rewards of the paper's network: per env, the embeddings of its last ``context`` inputs (an
+    input's embedding does not depend on its place in the window, so each is computed once); each step adds
+    the new one, the positions, and runs the blocks over the window.  A reset refills an env with the
+    embedding of a zero pad step, as the zero-padded segments of fitting start."""
+
+    def __init__(self, p: Params, cfg: NetConfig, num_envs: int, chunk: int = 256) -> None:
+        self.p, self.cfg, self.num_envs, self.chunk = p, cfg, num_envs, chunk
+        first = next(iter(p.values()))
+        self.members, device = first.shape[0], first.device
+        self.pad = _linear(torch.zeros(self.members, 1, cfg.input_dim, device=device), p, "embed")  # (M, 1, e)
+        self.window = torch.empty(self.members, num_envs, cfg.context, cfg.embed_dim, device=device)
+        self.positions = sinusoid_table(cfg.context, cfg.embed_dim, device)
+        self.reset()
+
+    def reset(self, ids: Tensor | None = None) -> None:
+        sel = slice(None) if ids is None else ids
+        self.window[:, sel] = self.pad.unsqueeze(2)
+
+    def step(self, x: Tensor) -> Tensor:
+        """Rewards (M, num_envs) of the newest step, x: normalised inputs (num_envs, input_dim)."""
+        m = self.members
+        new = _linear(x.unsqueeze(0).expand(m, *x.shape), self.p, "embed")  # (M, n, e)
+        self.window = torch.cat([self.window[:, :, 1:], new.unsqueeze(2)], dim=2)
+        out = []
+        for a in range(0, self.num_envs, self.chunk):
+            h = self.window[:, a:a + self.chunk] + self.positions
+            out.append(_linear(_norm(_window_blocks(self.p, self.cfg, h), self.p, "lnf"), self.p, "head")[..., 0])
+        return torch.cat(out, dim=1)

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from lapp_cli.io import atomic_write, atomic_write_text, load_tensors
 from lapp_cli.predictor.features import FeatureLayout
-from lapp_cli.predictor.networks import NetConfig, Params, TokenStream, step_rewards, window_rewards
+from lapp_cli.predictor.networks import NetConfig, Params, TokenStream, WindowStream, step_rewards, window_rewards
 from lapp_cli.predictor.report import FitReport
 from lapp_cli.spec.errors import SpecError
 
@@ -168,7 +168,9 @@ class RewardStream:
     def __init__(self, reward: PreferenceReward, num_envs: int) -> None:
         self.reward = reward
         self.num_envs = num_envs
-        self._tokens = TokenStream(reward.params, reward.config, num_envs)
+        cfg = reward.config
+        stream = WindowStream if cfg.kind == "transformer" and cfg.attention == "window" else TokenStream
+        self._tokens = stream(reward.params, cfg, num_envs)
 
     @torch.no_grad()
     def step(self, features: Tensor) -> Tensor:

@@ -567,9 +567,14 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
         except ValueError as exc:
             problems.append((loc, str(exc)))
         problems += _unread(loc, f"metric {metric!r}", METRICS.get(metric).requires, schema)
-    template = find_file(spec.prompt.template, Path(file))
+    from lapp_cli.prompts import template_name
+
+    name = template_name(spec)
+    template = find_file(name, Path(file))
     if template is None:
-        problems.append((("prompt", "template"), f"template file {spec.prompt.template!r} not found"))
+        key = "template" if spec.prompt.criteria == "staged" else "adaptive_template"
+        problems.append((("prompt", key), f"template file {name!r} not found" + (
+            "" if key == "template" else f" (prompt.criteria = 'adaptive' uses {name!r})")))
     else:
         extra += _template_problems(template, spec, schema)
     reason = labeller_problem(spec.llm)
@@ -579,6 +584,15 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
     errors = [SpecError(where(loc), _dotted(loc), message) for loc, message in problems] + extra
     if errors:
         raise SpecError.many(errors)
+
+
+def _profile_layer(data: dict[str, Any]) -> dict[str, Any]:
+    """The table of ``task.profile`` (empty for none or an unknown one: pydantic names the bad value)."""
+    from lapp_cli.spec.profiles import PROFILES
+
+    task = data.get("task")
+    name = task.get("profile") if isinstance(task, dict) else None
+    return copy.deepcopy(PROFILES[name]) if isinstance(name, str) and name in PROFILES else {}
 
 
 def _template_problems(path: Path, spec: TaskSpec, schema: Mapping[str, Any] | None) -> list[SpecError]:
@@ -606,6 +620,10 @@ def load_task(path: str | Path, overrides: list[str] | None = None, *, from_run:
     try:
         layers = load_layers(path)
         data, layer = apply_overrides(layers.merged(), overrides or [], problems)
+        profile = _profile_layer(data)
+        if profile:  # between the task files and --set: it wins over the files, --set wins over it
+            layers.files.append((f"profile {data['task']['profile']}", profile))
+            data, layer = apply_overrides(layers.merged(), overrides or [], [])  # bad items: reported above
         if layer:
             layers.files.append((OVERRIDES, layer))
         problems += table_problems(layers, data)

@@ -101,6 +101,10 @@ class TaskInfo(Strict):
         description="dotted keys this file replaces instead of merging into the extended file (e.g. 'reward')")
     plugins: list[str] = Field(default_factory=list, description="Python files (next to this task file) that "
                                "register reward terms, metrics, labellers or pair selectors for this task")
+    profile: Literal["lapp", "paper"] = Field(
+        "lapp", description="'paper' sets every paper-exact choice over the task files (window attention, 8 "
+        "heads, inline refit, adaptive-criteria prompts, the appendix's contact thresholds; `lapp train "
+        "--paper`); --set still wins; 'lapp' = the task files as they are (README: Fidelity)")
 
 
 class SolverSpec(Strict):
@@ -191,6 +195,16 @@ class InitSpec(Strict):
     _check_scale = field_validator("joint_pos_scale")(_ordered)
 
 
+class ContactSpec(Strict):
+    foot_force: float = Field(1.0, ge=0, description="a foot touches the ground above this force, N")
+    foot_contact: Literal["norm", "vertical"] = Field("norm", description="which force: its norm (any "
+                                                      "direction) or its vertical component (the paper's code)")
+    body_force: float = Field(1.0, ge=0, description="the base or a hip touches the ground above this force "
+                              "(norm), N")
+    collision_force: float = Field(0.1, ge=0, description="a thigh or calf collision counts above this force "
+                                   "(norm), N; the paper's code uses 0.13")
+
+
 class EntitySpec(Strict):
     low: tuple[float, float, float] = Field(description="lower corner of the box the entity is drawn in, m")
     high: tuple[float, float, float] = Field(description="upper corner, m")
@@ -212,6 +226,7 @@ class SimSpec(Strict):
     commands: CommandSpec = Field(default_factory=CommandSpec, description="velocity command")
     termination: TerminationSpec = Field(default_factory=TerminationSpec, description="episode terminations")
     init: InitSpec = Field(default_factory=InitSpec, description="reset state")
+    contact: ContactSpec = Field(default_factory=ContactSpec, description="contact thresholds of the named state")
     entities: dict[str, EntitySpec] = Field(default_factory=dict, description="where the robot family's scene "
                                             "entities (goals) are placed at reset, replacing the family's box")
 
@@ -289,6 +304,12 @@ class StateSpec(Strict):
 class PromptSpec(Strict):
     template: str = Field("prompts/plane.md", description="prompt template (Markdown), next to the task, "
                           "one folder up, or in the cwd")
+    criteria: Literal["staged", "adaptive"] = Field(
+        "staged", description="'staged': the template spells out the stages of training (stand, then move, then "
+        "gait); 'adaptive': the paper's style, the LLM decides which criteria matter at each stage itself "
+        "(the template is adaptive_template)")
+    adaptive_template: str | None = Field(None, description="template for criteria = 'adaptive'; None = the "
+                                          "template's name with .adaptive before .md (prompts/plane.adaptive.md)")
     segment_length: int = Field(24, ge=2, le=1000, description="policy steps per segment")
     pairs_per_prompt: int = Field(5, ge=1, le=50, description="segment pairs in one prompt")
     serialization: Literal["compact", "verbose"] = Field("compact", description="how segments are written")
@@ -389,6 +410,10 @@ class PreferenceSpec(Strict):
     layers: int = Field(6, ge=1, le=24, description="transformer layers")
     embed_dim: int = Field(128, ge=8, le=2048, description="transformer width")
     heads: int = Field(8, ge=1, le=64, description="attention heads (divide embed_dim)")
+    attention: Literal["banded", "window"] = Field(
+        "banded", description="transformer with seq_len > 1: 'banded' = one pass over a segment, rotary "
+        "positions, each block looking back part of the window (fast); 'window' = the paper's network, each "
+        "step's reward from its own zero-padded window, sinusoidal positions, full causal attention per block")
     mlp_hidden: list[int] = Field(default_factory=lambda: [256, 256], description="mlp predictor hidden sizes")
     ensemble_size: int = Field(9, ge=1, le=64, description="predictors trained (M)")
     keep: int = Field(3, ge=1, le=64, description="best predictors (by validation loss) kept for the reward")
@@ -439,6 +464,9 @@ class PpoSpec(Strict):
     empirical_normalization: bool = Field(False, description="normalise observations by running statistics")
     reward_scale: float = Field(1.0, gt=0, description="PPO sees reward_scale * (r_E + beta * r_p); the "
                                 "optimum is unchanged, the critic's targets are smaller")
+    scale_by_dt: bool = Field(True, description="true: PPO's reward is also multiplied by the policy step "
+                              "(legged_gym's convention, which the paper's Isaac Gym envs follow: the appendix "
+                              "weights are per second); false: the weights are per policy step")
 
 
 class TrainSpec(Strict):

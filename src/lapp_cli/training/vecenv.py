@@ -35,7 +35,8 @@ class LappVecEnv(VecEnv):
         self.device = device  # rsl_rl reads the name
         self._ppo_device = torch.device(device)
         self.cfg: dict[str, Any] = {"task": env.spec.task.name}
-        self.reward_scale = env.spec.ppo.reward_scale
+        ppo = env.spec.ppo
+        self.reward_scale = ppo.reward_scale * (env.dt if ppo.scale_by_dt else 1.0)
         # on the env's device: the rewards of a step are kept where the env computed them
         self.last_env_reward = torch.zeros(self.num_envs, device=env.device)
         self.last_pref_reward = torch.zeros(self.num_envs, device=env.device)

@@ -1,0 +1,111 @@
+"""Paper-exact mode: `profile = "paper"` (`lapp train --paper`) resolves to the paper's choices over any task
+file, --set still wins, both prompt styles exist for every task, and the state the paper's prompts assume."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+from lapp_backends.common import start_episodes, update_previous_step_entries
+
+from lapp_cli.prompts import PromptBuilder, template_path, template_problems
+from lapp_cli.spec import load_task
+from lapp_cli.spec.profiles import PROFILES, flat
+
+from .conftest import LAPP, SMALL, TASKS
+
+TASK_FILES = sorted(TASKS.glob("*.toml"))
+
+
+def resolved(spec: object, dotted: str) -> object:
+    node = spec
+    for part in dotted.split("."):
+        node = getattr(node, part)
+    return node
+
+
+@pytest.mark.parametrize("task", TASK_FILES, ids=lambda p: p.stem)
+def test_the_paper_profile_sets_every_paper_choice_over_the_task_file(task: Path) -> None:
+    spec = load_task(task, ['task.profile="paper"'])
+    expected = flat(PROFILES["paper"])
+    assert expected  # the table is not empty
+    for key, value in expected.items():
+        assert resolved(spec, key) == value, key
+    assert spec.task.profile == "paper" and spec.model_dump()["task"]["profile"] == "paper"  # saved with the run
+    assert template_path(spec).name == f"{task.stem}.adaptive.md"
+    default = load_task(task)
+    assert default.task.profile == "lapp" and default.preference.attention == "banded"
+    assert default.prompt.criteria == "staged" and template_path(default).name == f"{task.stem}.md"
+
+
+def test_set_wins_over_the_profile_and_the_profile_over_the_task_file() -> None:
+    cadence = TASKS / "cadence_high.toml"
+    assert load_task(cadence).preference.heads == 4  # the task file's choice
+    assert load_task(cadence, ['task.profile="paper"']).preference.heads == 8
+    assert load_task(cadence, ['task.profile="paper"', "preference.heads=2"]).preference.heads == 2
+    assert load_task(cadence, ["preference.heads=2", 'task.profile="paper"']).preference.heads == 2
+
+
+@pytest.mark.parametrize("task", TASK_FILES, ids=lambda p: p.stem)
+@pytest.mark.parametrize("criteria", ["staged", "adaptive"])
+def test_both_prompt_styles_render_and_validate(task: Path, criteria: str) -> None:
+    spec = load_task(task, [f'prompt.criteria="{criteria}"'])
+    raw = template_path(spec).read_text()
+    assert template_problems(raw, [v.name for v in spec.state.llm], None) == []
+    system = PromptBuilder(spec).system(5)
+    assert "{{" not in system and "Stage of training" in system
+    staged = "Early on" in system
+    assert staged == (criteria == "staged")
+    assert ("Decide for yourself" in system) == (criteria == "adaptive")
+
+
+def test_the_unwrapped_pitch_counts_on_through_a_full_backward_flip() -> None:
+    """base_pitch_unwrapped falls by 2 pi over one backward turn, where the Euler pitch folds at 90 deg."""
+    n, steps, rate = 2, 40, -2 * math.pi / 40  # one full backward turn in 40 steps
+    state = {"projected_gravity": torch.zeros(n, 3), "base_pitch_unwrapped": torch.zeros(n, 1),
+             "actions": torch.zeros(n, 12)}
+
+    def gravity(pitch: float) -> torch.Tensor:  # body-frame gravity of a pure pitch: (sin p, 0, -cos p)
+        return torch.tensor([math.sin(pitch), 0.0, -math.cos(pitch)]).repeat(n, 1)
+
+    state["projected_gravity"][:] = gravity(0.1)
+    start_episodes(state, torch.arange(n), torch.zeros(n, 12), torch.zeros(n, 4, dtype=torch.bool))
+    for k in range(1, steps + 1):
+        state["projected_gravity"][:] = gravity(0.1 + rate * k)
+        update_previous_step_entries(state, torch.zeros(n, 12), torch.zeros(n, 4, dtype=torch.bool), 0.02)
+    torch.testing.assert_close(state["base_pitch_unwrapped"][:, 0], torch.full((n,), 0.1 - 2 * math.pi))
+
+
+def test_backflip_shows_the_llm_the_unwrapped_pitch() -> None:
+    spec = load_task(TASKS / "backflip.toml")
+    assert "base_pitch_unwrapped" in [v.name for v in spec.state.llm]
+    assert "keep decreasing" in PromptBuilder(spec).system(5)
+
+
+def test_paper_contact_thresholds_reach_the_named_state() -> None:
+    from lapp_cli.env import TaskEnv
+
+    for contact in ("norm", "vertical"):
+        spec = load_task(TASKS / "plane.toml", ["sim.num_envs=2", f'sim.contact.foot_contact="{contact}"',
+                                                "sim.contact.foot_force=1e6"])
+        env = TaskEnv(spec, obs_noise=False)
+        try:
+            env.step(torch.zeros(2, 12))
+            assert not env.state["feet_contacts"].any()  # no foot carries 1 MN: the threshold is the spec's
+        finally:
+            env.close()
+
+
+def test_lapp_train_paper_records_the_profile(tmp_path: Path) -> None:
+    items = [*SMALL, "train.iterations=2", "preference.layers=1", "preference.embed_dim=16",
+             "preference.heads=2", "preference.seq_len=4"]
+    out = subprocess.run([LAPP, "train", "plane", "--paper", "--run-dir", str(tmp_path),
+                          *[a for item in items for a in ("--set", item)]], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    saved = next(tmp_path.glob("plane/*/spec.toml")).read_text()
+    assert 'profile = "paper"' in saved and 'attention = "window"' in saved and 'criteria = "adaptive"' in saved
+    assert "heads = 2" in saved  # --set won over the profile's 8
