@@ -14,7 +14,7 @@ takes on 2 shared cores; ``--skip-accuracy`` leaves it out).
 
 Attention section (``bench_attention``): the paper's "window" network against the fast "banded" one, side by
 side at seq_len 8 -- rollout ms per step (512 envs), fit seconds per member-epoch, and accuracy on real
-scripted-teacher labels of a MuJoCo rollout of tasks/cadence_high.toml (~10 min; ``--skip-attention``):
+scripted-teacher labels of a MuJoCo rollout of tasks/cadence_high.toml (~7 min; ``--skip-attention``):
 
     .venv/bin/python benchmarks/bench_predictor.py --only-attention --threads 2
 
@@ -229,7 +229,7 @@ def stream_ms(layers: int, embed: int, heads: int, attention: str) -> float:
     step = torch.randn(STREAM_ENVS, LAYOUT.dim)
     for _ in range(8):  # fill the history: steady state
         stream.step(step)
-    return ms_per_call(lambda: stream.step(step), 3 if layers * embed >= 512 else 10)
+    return ms_per_call(lambda: stream.step(step), 3 if layers * embed >= 512 else 10, rounds=5)
 
 
 def attention_fit_cost(args: argparse.Namespace) -> dict[str, float]:
@@ -358,8 +358,8 @@ def main() -> None:
     parser.add_argument("--attention-held-out", type=int, default=500, help="held-out teacher-labelled pairs")
     parser.add_argument("--attention-seeds", type=int, default=3, help="fit seeds per attention")
     parser.add_argument("--attention-members", type=int, default=1, help="ensemble size (all kept)")
-    parser.add_argument("--attention-epochs", type=int, nargs=2, default=[20, 40], metavar=("N_MIN", "N_MAX"),
-                        help="epoch bounds of the accuracy fits (paper rule in between)")
+    parser.add_argument("--attention-epochs", type=int, nargs=2, default=[30, 90], metavar=("N_MIN", "N_MAX"),
+                        help="epoch bounds of the accuracy fits (the paper's; its alpha rule in between)")
     parser.add_argument("--grid", type=lambda s: tuple(int(v) for v in s.split("x")), nargs="*",
                         default=[(1, 32, 4), (2, 64, 4), (4, 64, 8), (6, 64, 8)],
                         help="extra sizes LAYERSxEMBEDxHEADS for the inference table")

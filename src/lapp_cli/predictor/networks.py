@@ -324,6 +324,9 @@ def _window_blocks(p: Params, cfg: NetConfig, h: Tensor) -> Tensor:
     for k in range(cfg.layers):
         last = k == cfg.layers - 1
         a = _norm(h.reshape(m, n * length, e), p, f"{k}.ln1")
+        if length == 1:  # a one-step window (Markovian): attention over one token is its value
+            h = _mlp_block(h.reshape(m, n, e) + _value_only(a, p, k, e), p, k).reshape(m, n, 1, e)
+            continue
         qkv = _linear(a, p, f"{k}.qkv").reshape(m * n, length, 3, heads, hd).permute(2, 0, 3, 1, 4)
         q, key, v = qkv[0], qkv[1], qkv[2]
         if last:  # the newest token sees the whole window: no mask needed

@@ -109,7 +109,8 @@ class PreferenceReward:
         return step_rewards(self.params, self.config, x.unsqueeze(0).expand(self.num_members, *x.shape))
 
     def segment_rewards(self, features: Tensor | np.ndarray) -> Tensor:
-        """Ensemble step rewards (B, T) of segments (B, T, dim) in one banded pass each."""
+        """Ensemble step rewards (B, T) of segments (B, T, dim) in one call each (for
+        attention = "window" every window of a segment is one batch)."""
         return self.member_segment_rewards(features).mean(0)
 
     def stream(self, num_envs: int) -> RewardStream:

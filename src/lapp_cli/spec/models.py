@@ -417,9 +417,11 @@ class PreferenceSpec(Strict):
     mlp_hidden: list[int] = Field(default_factory=lambda: [256, 256], description="mlp predictor hidden sizes")
     ensemble_size: int = Field(9, ge=1, le=64, description="predictors trained (M)")
     keep: int = Field(3, ge=1, le=64, description="best predictors (by validation loss) kept for the reward")
-    n_min: int = Field(30, ge=0, description="fewest pairs relabelled per round")
-    n_max: int = Field(90, ge=1, description="most pairs relabelled per round")
-    alpha: float = Field(1.3, gt=0, description="growth of the pairs per round")
+    n_min: int = Field(30, ge=0, description="fewest epochs a member trains before the early stop may fire "
+                       "(Algorithm 1's N_min)")
+    n_max: int = Field(90, ge=1, description="most epochs a member trains (N_max)")
+    alpha: float = Field(1.3, gt=0, description="early stop: a member stops once its validation loss exceeds "
+                         "alpha times its training loss")
     epsilon: float = Field(0.15, ge=0, lt=1, description="label smoothing of the preference loss")
     val_fraction: float = Field(0.1, gt=0, lt=1, description="share of the pairs held out for validation")
     dataset_size: int = Field(500, ge=1, description="labelled pairs kept (FIFO)")
@@ -464,6 +466,9 @@ class PpoSpec(Strict):
     empirical_normalization: bool = Field(False, description="normalise observations by running statistics")
     reward_scale: float = Field(1.0, gt=0, description="PPO sees reward_scale * (r_E + beta * r_p); the "
                                 "optimum is unchanged, the critic's targets are smaller")
+    only_positive_env_reward: bool = Field(False, description="clip r_E at 0 before r_p is added "
+                                           "(legged_gym's only_positive_rewards: a negative step is not "
+                                           "worth ending the episode early for)")
     scale_by_dt: bool = Field(True, description="true: PPO's reward is also multiplied by the policy step "
                               "(legged_gym's convention, which the paper's Isaac Gym envs follow: the appendix "
                               "weights are per second); false: the weights are per policy step")

@@ -37,6 +37,7 @@ class LappVecEnv(VecEnv):
         self.cfg: dict[str, Any] = {"task": env.spec.task.name}
         ppo = env.spec.ppo
         self.reward_scale = ppo.reward_scale * (env.dt if ppo.scale_by_dt else 1.0)
+        self.clip_env_reward = ppo.only_positive_env_reward
         # on the env's device: the rewards of a step are kept where the env computed them
         self.last_env_reward = torch.zeros(self.num_envs, device=env.device)
         self.last_pref_reward = torch.zeros(self.num_envs, device=env.device)
@@ -57,6 +58,8 @@ class LappVecEnv(VecEnv):
         reward = out.reward
         log = dict(out.log)
         self.last_env_reward = reward
+        if self.clip_env_reward:
+            reward = reward.clamp(min=0.0)
         if self.preference is not None:
             r_p = self.preference.last_reward().to(reward.device)
             self.last_pref_reward = r_p

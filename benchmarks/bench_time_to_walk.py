@@ -1,0 +1,137 @@
+"""Time to a stepping walk: LAPP (scripted teacher) and the PPO baseline, each trained alone on the machine.
+
+The criterion (at a 1.0 m/s command, ``lapp eval --command 1.0``): velocity error < 0.1 m/s, at least 1.5
+touch-downs per second on every foot, mean foot slip < 0.1 m/s, no falls.  Each run trains for at most
+``--budget-min`` minutes (or ``--iterations``), saving a checkpoint every ``--eval-every`` iterations; after
+it ends every checkpoint is evaluated (so evaluation never competes with training for the cores) and the
+first that meets the criterion gives the minutes (from the start of ``lapp train`` to that checkpoint's
+save) and env steps to criterion.
+
+    .venv/bin/python benchmarks/bench_time_to_walk.py --seeds 0 1 2 --budget-min 10
+    .venv/bin/python benchmarks/bench_time_to_walk.py --modes ppo --seeds 0 --set reward.torques.weight=-1e-5
+
+A long benchmark (tens of minutes), not in CI.  Ends with one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LAPP = str(Path(sys.executable).parent / "lapp")
+CRITERION = {"velocity_error": ("<", 0.1), "touchdown_rate": (">=", 1.5), "foot_slip": ("<", 0.1),
+             "fall_rate": ("==", 0.0)}
+
+
+def train(task: str, mode: str, seed: int, args: argparse.Namespace, root: Path) -> tuple[Path, float]:
+    """Train one run; returns its folder and the wall-clock start (epoch seconds)."""
+    cmd = [LAPP, "train", task, "--seed", str(seed), "--iterations", str(args.iterations), "--run-dir", str(root),
+           "--set", f"train.save_interval={args.eval_every}"]
+    cmd += ["--no-preference"] if mode == "ppo" else []
+    cmd += [a for item in args.set for a in ("--set", item)]
+    start = time.time()
+    try:
+        subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                       timeout=args.budget_min * 60, check=True)
+    except subprocess.TimeoutExpired:
+        pass  # the budget is spent: the checkpoints saved so far are what the run reached
+    except subprocess.CalledProcessError as exc:
+        raise SystemExit(f"{mode} seed {seed}: lapp train failed: {exc.stderr.strip()[-400:]}") from None
+    runs = sorted((root / Path(task).stem).iterdir())
+    return runs[-1], start
+
+
+def evaluate(run: Path, iteration: int, episodes: int) -> dict[str, float]:
+    out = subprocess.run([LAPP, "eval", str(run), "--checkpoint", str(iteration), "--command", "1.0",
+                          "--metric", "velocity_tracking,gait,fall_rate", "--episodes", str(episodes), "--json"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600, check=True)
+    rows = json.loads(out.stdout)["metrics"]
+    feet = [rows[f"touchdown_rate_{f}"]["mean"] for f in ("FL", "FR", "RL", "RR")]
+    return {"velocity_error": rows["velocity_error"]["mean"], "touchdown_rate": min(feet),
+            "foot_slip": rows["foot_slip"]["mean"], "fall_rate": rows["fall_rate"]["mean"],
+            "forward_velocity": rows["forward_velocity"]["mean"]}
+
+
+def meets(metrics: dict[str, float]) -> bool:
+    ops = {"<": lambda a, b: a < b, ">=": lambda a, b: a >= b, "==": lambda a, b: a == b}
+    return all(ops[op](metrics[name], bound) for name, (op, bound) in CRITERION.items())
+
+
+def checkpoints(run: Path) -> list[tuple[int, float, int]]:
+    """(iteration, saved at (epoch s), env steps) of every complete checkpoint, in order."""
+    out = []
+    for folder in sorted((run / "checkpoints").iterdir()):
+        meta = folder / "meta.json"
+        if folder.name.isdigit() and meta.is_file():
+            m = json.loads(meta.read_text())
+            saved = dt.datetime.fromisoformat(m["saved_at"]).timestamp()
+            out.append((int(m["iteration"]), saved, int(m["env_steps"])))
+    return out
+
+
+def one_run(task: str, mode: str, seed: int, args: argparse.Namespace, root: Path) -> dict[str, float | None]:
+    run, start = train(task, mode, seed, args, root)
+    reached: dict[str, float | None] = {"minutes": None, "env_steps": None, "iteration": None}
+    last: dict[str, float] = {}
+    for iteration, saved, steps in checkpoints(run):
+        last = evaluate(run, iteration, args.episodes)
+        print(f"  {mode:<5} seed {seed} it {iteration:>5} {(saved - start) / 60:6.1f} min  "
+              + "  ".join(f"{k} {v:.3f}" for k, v in last.items()), flush=True)
+        if meets(last):
+            reached = {"minutes": (saved - start) / 60, "env_steps": steps, "iteration": iteration}
+            break
+    return {**reached, **{f"last_{k}": v for k, v in last.items()}, "run": str(run)}  # type: ignore[dict-item]
+
+
+def spread(values: list[float]) -> str:
+    if not values:
+        return "n/a"
+    return f"{statistics.median(values):.1f} ({min(values):.1f}-{max(values):.1f})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="plane")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--modes", nargs="+", default=["lapp", "ppo"], choices=["lapp", "ppo"])
+    parser.add_argument("--budget-min", type=float, default=10.0, help="wall-clock budget of one run")
+    parser.add_argument("--iterations", type=int, default=2000, help="iteration cap of one run")
+    parser.add_argument("--eval-every", type=int, default=25, help="iterations between evaluated checkpoints")
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--set", action="append", default=[], help="KEY=VALUE passed to every lapp train")
+    parser.add_argument("--run-dir", type=Path, default=None, help="keep the runs here (default: a temp dir)")
+    args = parser.parse_args()
+    root = args.run_dir or Path(tempfile.mkdtemp(prefix="time_to_walk_"))
+    print(f"task {args.task}, seeds {args.seeds}, budget {args.budget_min} min, checkpoints every "
+          f"{args.eval_every} it, overrides {args.set or 'none'}, runs in {root}")
+    results: dict[str, list[dict[str, float | None]]] = {m: [] for m in args.modes}
+    for seed in args.seeds:
+        for mode in args.modes:
+            results[mode].append(one_run(args.task, mode, seed, args, root / mode))
+    print(f"\n{'mode':<6}{'seed':>5}{'minutes':>9}{'env steps':>11}{'iteration':>10}{'last error':>11}"
+          f"{'last td/s':>10}{'last slip':>10}{'last falls':>11}")
+    metrics: dict[str, float] = {}
+    for mode, rows in results.items():
+        for seed, r in zip(args.seeds, rows, strict=True):
+            shown = [f"{r[k]:.1f}" if isinstance(r[k], float) else ("-" if r[k] is None else str(r[k]))
+                     for k in ("minutes", "env_steps", "iteration")]
+            print(f"{mode:<6}{seed:>5}{shown[0]:>9}{shown[1]:>11}{shown[2]:>10}{r['last_velocity_error']:>11.3f}"
+                  f"{r['last_touchdown_rate']:>10.2f}{r['last_foot_slip']:>10.3f}{r['last_fall_rate']:>11.2f}")
+        minutes = [float(r["minutes"]) for r in rows if r["minutes"] is not None]  # type: ignore[arg-type]
+        print(f"{mode}: reached in {len(minutes)}/{len(rows)} seeds; minutes median (range) {spread(minutes)}")
+        metrics[f"{mode}_reached"] = len(minutes)
+        if minutes:
+            metrics[f"{mode}_minutes_median"] = statistics.median(minutes)
+    print(json.dumps({"benchmark": "time_to_walk", "metrics": metrics}))
+
+
+if __name__ == "__main__":
+    main()
