@@ -37,6 +37,7 @@ def problems(path: Path, overrides: list[str] | None = None) -> list[tuple[str |
 
 ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("prompt", "adaptive_template"): None,
                ("preference", "attention"): "banded", ("ppo", "scale_by_dt"): True,
+               ("ppo", "only_positive_env_reward"): False,
                ("sim", "contact"): models.ContactSpec().model_dump(mode="json")}
 
 
