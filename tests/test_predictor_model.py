@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+from typing import Any
 
 import numpy as np
 import pytest
@@ -31,12 +32,8 @@ def random_reward(seq_len: int, layers: int, dim: int = 5, members: int = 2, kin
     return PreferenceReward(cfg, params, torch.randn(dim, generator=gen), torch.rand(dim, generator=gen) + 0.5)
 
 
-def naive_window_reward(r: PreferenceReward, window: torch.Tensor) -> torch.Tensor:
-    """Independent reference: one window (L, D) of normalised inputs, evaluated on its own, position by
-    position with explicit loops; every block's band truncated at the window's left edge."""
-    cfg, L = r.config, window.shape[0]
-    e, heads = cfg.embed_dim, cfg.heads
-    hd = e // heads
+def reference_layers(r: PreferenceReward) -> tuple[Any, Any]:
+    """Layer norm and linear layer of member m, written out for the naive references below."""
 
     def ln(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
         y = (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-5)
@@ -44,6 +41,18 @@ def naive_window_reward(r: PreferenceReward, window: torch.Tensor) -> torch.Tens
 
     def lin(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
         return x @ r.params[f"{name}.w"][m] + r.params[f"{name}.b"][m, 0]
+
+    return ln, lin
+
+
+def naive_window_reward(r: PreferenceReward, window: torch.Tensor) -> torch.Tensor:
+    """Independent reference: one window (L, D) of normalised inputs, evaluated on its own, position by
+    position with explicit loops; every block's band truncated at the window's left edge."""
+    cfg, L = r.config, window.shape[0]
+    e, heads = cfg.embed_dim, cfg.heads
+    hd = e // heads
+
+    ln, lin = reference_layers(r)
 
     def rot(v: torch.Tensor, pos: int) -> torch.Tensor:  # rotary: pair (i, i + hd/2) as a complex number
         half = hd // 2
@@ -77,12 +86,7 @@ def naive_paper_window_reward(r: PreferenceReward, window: torch.Tensor) -> torc
     e, heads = cfg.embed_dim, cfg.heads
     hd = e // heads
 
-    def ln(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
-        y = (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-5)
-        return y * r.params[f"{name}.w"][m, 0] + r.params[f"{name}.b"][m, 0]
-
-    def lin(x: torch.Tensor, name: str, m: int) -> torch.Tensor:
-        return x @ r.params[f"{name}.w"][m] + r.params[f"{name}.b"][m, 0]
+    ln, lin = reference_layers(r)
 
     position = torch.zeros(L, e)
     for pos in range(L):
@@ -108,36 +112,23 @@ def naive_paper_window_reward(r: PreferenceReward, window: torch.Tensor) -> torc
 
 
 @pytest.mark.parametrize(("seq_len", "layers"), [(8, 3), (5, 6), (8, 1), (1, 2)])
-def test_the_paper_window_network_equals_each_window_in_a_loop(seq_len: int, layers: int) -> None:
-    """attention = "window": one batched call over every window of every segment gives, for each step, the
-    naive loop over that step's own zero-padded window (the padding included)."""
-    r = random_reward(seq_len, layers, attention="window")
+@pytest.mark.parametrize("attention", ["banded", "window"])
+def test_every_step_equals_its_own_window_in_a_naive_loop(seq_len: int, layers: int, attention: str) -> None:
+    """One call over whole segments (a banded pass; for attention = "window" every window batched) gives, for
+    each step, the naive loop over that step's own zero-padded window (the padding included)."""
+    r = random_reward(seq_len, layers, attention=attention)
+    reference = naive_window_reward if attention == "banded" else naive_paper_window_reward
     feats = torch.randn(2, 11, 5, generator=torch.Generator().manual_seed(3))
-    batched = r.segment_rewards(feats)
-    assert batched.shape == (2, 11)
+    rewards = r.segment_rewards(feats)
+    assert rewards.shape == (2, 11)
     x = r.normalise(feats)
     for b in range(2):
         padded = torch.cat([torch.zeros(seq_len - 1, 5), x[b]])
         for t in range(11):
-            ref = naive_paper_window_reward(r, padded[t:t + seq_len])
-            assert torch.allclose(batched[b, t], ref, atol=2e-5, rtol=1e-4), (b, t)
-    banded = random_reward(seq_len, layers)  # same weights, the other function class
-    if seq_len > 1:
-        assert not torch.allclose(banded.segment_rewards(feats), batched, atol=1e-3)
-
-
-@pytest.mark.parametrize(("seq_len", "layers"), [(8, 3), (5, 6), (8, 1)])
-def test_one_banded_pass_equals_each_window_on_its_own(seq_len: int, layers: int) -> None:
-    r = random_reward(seq_len, layers)
-    feats = torch.randn(2, 11, 5, generator=torch.Generator().manual_seed(3))
-    one_pass = r.segment_rewards(feats)
-    assert one_pass.shape == (2, 11)
-    x = r.normalise(feats)
-    for b in range(2):
-        padded = torch.cat([torch.zeros(seq_len - 1, 5), x[b]])
-        for t in range(11):
-            ref = naive_window_reward(r, padded[t:t + seq_len])
-            assert torch.allclose(one_pass[b, t], ref, atol=2e-5, rtol=1e-4), (b, t)
+            ref = reference(r, padded[t:t + seq_len])
+            assert torch.allclose(rewards[b, t], ref, atol=2e-5, rtol=1e-4), (b, t)
+    if attention == "window" and seq_len > 1:  # same weights, the other function class
+        assert not torch.allclose(random_reward(seq_len, layers).segment_rewards(feats), rewards, atol=1e-3)
 
 
 def test_reward_sees_exactly_the_last_seq_len_steps() -> None:
