@@ -307,8 +307,7 @@ def test_the_same_seed_gives_the_same_episodes(make: Callable[..., Any]) -> None
 
 
 def test_a_backend_told_what_the_task_reads_keeps_only_that_with_the_same_values(make: Callable[..., Any]) -> None:
-    if "reads" not in inspect.signature(make.cls).parameters:  # type: ignore[attr-defined]
-        pytest.skip("this backend fills every entry (the protocol's reads is optional)")
+    assert "reads" in inspect.signature(make.cls).parameters  # type: ignore[attr-defined]
     reads = ["joint_pos", "feet_last_air_time", "base_height_max"]
     full, part = make(_random_spec(3)), make(_random_spec(3), reads=reads)
     kept = GO2_STATE.closure(reads)

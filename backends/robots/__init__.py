@@ -11,6 +11,7 @@ actuates as ``[[joint]]`` tables; only the MuJoCo backend builds such a robot.
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -256,8 +257,10 @@ def _mjcf_robot(path: Path, head: dict[str, Any], data: dict[str, Any]) -> Robot
     return _check_joints(robot, path)
 
 
+@functools.lru_cache(maxsize=32)
 def resolve_robot(name: str) -> Robot:
-    """A ``[sim] robot`` value: a built-in name, a path to a robot file, or ``menagerie:<name>``."""
+    """A ``[sim] robot`` value: a built-in name, a path to a robot file, or ``menagerie:<name>``; read once
+    per process (the backend, the task loader and the state schema all ask for it)."""
     if name.startswith("menagerie:"):
         from lapp_backends.mujoco.menagerie import load_menagerie_robot
 

@@ -90,9 +90,6 @@ class Family(Mapping[str, StateVar]):
     def __len__(self) -> int:
         return len(self.variables)
 
-    def __hash__(self) -> int:
-        return hash((self.name, str(self.source)))
-
     def closure(self, reads: Iterable[str] | None) -> list[str]:
         """The entries a backend keeps for a task that reads ``reads`` (None: all): those, what they need to be
         filled, ``actions`` and the ``command`` where the family has one (its draws share each env's random
