@@ -75,6 +75,39 @@ def test_baseline_and_ablations_run(tmp_path: Path, extra: list[str]) -> None:
         assert trainer.pref_listener.model.config.kind == "mlp"
 
 
+class _ThreadsSeen:
+    """An env listener that records how many threads torch had at each env step."""
+
+    def __init__(self) -> None:
+        self.seen: set[int] = set()
+
+    def on_step(self, state: dict, dones: torch.Tensor) -> None:
+        self.seen.add(torch.get_num_threads())
+
+    def on_reset(self, ids: torch.Tensor) -> None:
+        self.seen.add(torch.get_num_threads())
+
+
+def test_rollout_runs_torch_on_one_thread_and_the_update_on_torch_threads(tmp_path: Path) -> None:
+    trainer = make_trainer(tmp_path, "train.iterations=2", "preference.enabled=false", "train.torch_threads=2")
+    rollout = _ThreadsSeen()
+    trainer.env.listeners.append(rollout)
+    update_threads: list[int] = []
+    update = trainer.runner.alg.update
+
+    def counted_update() -> dict:
+        update_threads.append(torch.get_num_threads())
+        return update()
+
+    trainer.runner.alg.update = counted_update
+    try:
+        trainer.train()
+    finally:
+        torch.set_num_threads(1)
+    assert rollout.seen == {1}, "MuJoCo's threads step the envs: torch must not spin beside them"
+    assert update_threads == [2, 2]
+
+
 def test_loop_labels_through_litellm_over_http(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     fake_key = "sk-loopback-fake_key-0123456789abcdef"
     monkeypatch.setenv("LAPP_TEST_KEY", fake_key)

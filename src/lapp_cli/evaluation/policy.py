@@ -85,7 +85,7 @@ def load_policy(run: RunDir, checkpoint: str | int = "latest", *, num_envs: int 
     meta = read_meta(path)
     base = spec if spec is not None else run_spec(run, overrides)
     espec = eval_spec(base, num_envs, command, randomize)
-    torch.set_num_threads(espec.train.torch_threads)
+    torch.set_num_threads(1)  # a rollout only, as in training: MuJoCo's threads have the cores
     env = TaskEnv(espec, obs_noise=False)
     try:
         vecenv = LappVecEnv(env, None, device="cpu")

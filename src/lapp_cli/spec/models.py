@@ -479,8 +479,9 @@ class TrainSpec(Strict):
     save_interval: int = Field(50, ge=1, description="iterations between checkpoints")
     run_dir: str = Field("runs", description="root folder of runs")
     device: Literal["cpu", "cuda"] = Field("cpu", description="torch device of PPO and the predictor")
-    torch_threads: int = Field(1, ge=1, description="threads torch uses beside MuJoCo's (PPO update, predictor); "
-                               "measure on your machine (README: Benchmarks)")
+    torch_threads: int = Field(2, ge=1, description="threads torch uses for the PPO update and predictor fits "
+                               "(rollouts run torch on one thread beside MuJoCo's); measure on your machine "
+                               "(README: Benchmarks)")
 
 
 class SuccessCondition(Strict):

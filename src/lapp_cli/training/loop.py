@@ -147,6 +147,7 @@ class Trainer:
         env_seconds, env_rewards, pref_rewards, logs = 0.0, [], [], []
         physics0 = self.env.physics_seconds
         pref0 = self.pref_listener.seconds if self.pref_listener is not None else 0.0
+        torch.set_num_threads(1)  # the rollout's tensors are small; MuJoCo's threads have the cores
         obs = self.vecenv.get_observations()
         alg.train_mode()
         with torch.inference_mode():
@@ -165,6 +166,7 @@ class Trainer:
                 logs.append(extras["log"])
             alg.compute_returns(obs)
         t1 = time.perf_counter()
+        torch.set_num_threads(spec.train.torch_threads)  # the physics threads are idle during the update
         losses = alg.update()
         t2 = time.perf_counter()
         self.iteration = it
