@@ -26,16 +26,13 @@ test: setup
 wheel-check: setup
 	BUILD_PYTHON=$(PY) PYTHON=$(PYTHON) TORCH="$(TORCH)" bash .ci/wheel_check.sh
 
-# A short plane run with the offline scripted teacher and the CPU-sized predictor (a few minutes on 2 cores).
-# Longer runs: `make train TRAIN_ARGS="--iterations 300"` or call `lapp train` directly.
-TRAIN_ARGS ?= --iterations 40
-QUICK = --num-envs 256 --set preference.initial_pairs=200 --set preference.relabel_interval=20 \
-	--set preference.layers=2 --set preference.embed_dim=32 --set preference.heads=4 \
-	--set preference.n_max=30 --set preference.n_min=10 \
-	--set 'ppo.actor_hidden=[256,128,64]' --set 'ppo.critic_hidden=[256,128,64]' --set train.save_interval=20
+# The plane task with the offline scripted teacher, at tasks/plane.toml's CPU-sized defaults: long enough to
+# reach the stepping criterion (README "Real runs"). Shorter: `make train TRAIN_ARGS="--iterations 40"`.
+TRAIN_ARGS ?= --iterations 300
+TRAIN_SETS = --set train.save_interval=25  # a checkpoint to evaluate every 25 iterations
 
 train: setup
-	$(VENV)/bin/lapp train tasks/plane.toml $(QUICK) $(TRAIN_ARGS)
+	$(VENV)/bin/lapp train tasks/plane.toml $(TRAIN_SETS) $(TRAIN_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check src backends tests benchmarks

@@ -226,7 +226,7 @@ def test_export_matches_the_torch_policy_on_any_batch(lapp_run: RunDir, tmp_path
     assert len(info["default_joint_pos"]) == 12 and info["default_joint_pos"]["FL_thigh_joint"] == pytest.approx(0.8)
     assert info["pd_gains"]["kp"] == spec.sim.control.kp and info["pd_gains"]["kd"] == spec.sim.control.kd
     assert info["action"]["scale"] == 0.25 and info["control"]["rate_hz"] == pytest.approx(50.0)
-    assert info["commands"]["lin_vel_x"] == [0.0, 2.2]  # the training range, not the eval command
+    assert info["commands"]["lin_vel_x"] == [0.0, 1.5]  # the training range (plane.toml), not the eval command
     with pytest.raises(SpecError, match="unknown format 'tflite'"):
         run_export(lapp_run.path, "tflite", console)
 

@@ -45,10 +45,10 @@ def test_dry_run_shows_the_first_prompt_and_prices_the_run(tmp_path: Path, monke
         assert server.requests == []  # no network
     text = out.export_text()
     assert "system message" in text and "Pair 5" in text and "Pair 6" not in text
-    assert info["run_pairs"] == labelling_schedule(spec) == 500 + 20 * 100
-    assert info["run_prompts"] == 500 and info["prices"] == "task file prices"
+    assert info["run_pairs"] == labelling_schedule(spec) == 300 + 10 * 2000  # initial + per iteration x 2000
+    assert info["run_prompts"] == (300 + 10 * 2000) // 5 and info["prices"] == "task file prices"
     assert 0 < info["system_tokens"] < info["tokens_per_prompt"] < info["other_style_tokens"]
-    assert info["run_cost_max"] == pytest.approx(500 * info["prompt_cost_max"])
+    assert info["run_cost_max"] == pytest.approx(info["run_prompts"] * info["prompt_cost_max"])
     assert info["prompt_cost_expected"] < info["prompt_cost_max"]
     assert "tokens per pair" in text and "cost of the run" in text
 

@@ -41,6 +41,30 @@ ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("
                ("sim", "contact"): models.ContactSpec().model_dump(mode="json")}
 
 
+# Deliberate default changes since the snapshot (issue 14: plane.toml, which every task extends, sized for a
+# 2-core CPU): a task that inherited the old value now has the new one; a task that set its own keeps it.
+CHANGED_DEFAULTS = {
+    ("train",): {"torch_threads": (1, 2)},
+    ("preference",): {"layers": (6, 2), "embed_dim": (128, 32), "heads": (8, 4), "n_min": (30, 10),
+                      "n_max": (90, 30), "initial_pairs": (500, 300), "pairs_per_iteration": (1, 10),
+                      "relabel_interval": (100, 20), "ensemble_size": (9, 5)},
+    ("ppo",): {"actor_hidden": ([512, 256, 128], [256, 128, 64]), "critic_hidden": ([512, 256, 128], [256, 128, 64])},
+    ("sim", "commands"): {"lin_vel_x": ([0.0, 2.2], [0.0, 1.5])},
+    ("reward", "base_height_exp"): {"weight": (1.0, 0.0)},
+}
+PLANE_DESCRIPTION = "Go2 locomotion on a flat plane, tracking a forward velocity command in [0, 1.5] m/s"
+
+
+def with_changed_defaults(rest: dict[str, typing.Any]) -> None:
+    for path, changes in CHANGED_DEFAULTS.items():
+        table = rest
+        for part in path:
+            table = table.get(part, {})
+        for key, (old, new) in changes.items():
+            if key in table and table[key] == old:
+                table[key] = new
+
+
 def joint_pose(overrides: dict[str, float]) -> dict[str, float]:
     """The Go2's joint angles a default_joint_pos table gives (groups or joints over the robot's own pose)."""
     return default_joint_angles(load_robot("go2"), overrides)
@@ -83,6 +107,9 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
     old = json.loads(json.dumps(SNAPSHOT[name]))
     init = old["rest"]["sim"]["init"]  # the snapshot's pose is by the joint groups the spec then required
     init["default_joint_pos"] = joint_pose(init["default_joint_pos"])
+    with_changed_defaults(old["rest"])
+    if name == "plane":
+        old["rest"]["task"]["description"] = PLANE_DESCRIPTION
     view = consumer_view(load_task(TASKS / f"{name}.toml"))
     if name == "backflip":  # shown to the LLM on purpose since: the pitch counted through full turns
         view["llm"] = [v for v in view["llm"] if v[0] != "base_pitch_unwrapped"]

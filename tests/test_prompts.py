@@ -189,4 +189,4 @@ def test_placeholder_names_have_one_source() -> None:
     every = " ".join(f"{{{{{name}}}}}" for name in FILLERS) + " {{var:base_height}}"
     assert template_problems(every, [v.name for v in spec.state.llm]) == []
     system = PromptBuilder(spec, template=every).system(3)
-    assert "{{" not in system and "0 and 2.2 m/s" in system and "[0, 1, 1]" in system
+    assert "{{" not in system and "0 and 1.5 m/s" in system and "[0, 1, 1]" in system

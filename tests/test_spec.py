@@ -29,15 +29,19 @@ def test_every_shipped_task_validates() -> None:
             "jump", "backflip"} <= names
 
 
-def test_defaults_are_the_papers() -> None:
-    spec = load_task(TASKS / "plane.toml")
+def test_paper_profile_gives_the_papers_numbers_over_the_cpu_sized_plane() -> None:
+    spec = load_task(TASKS / "plane.toml", ['task.profile="paper"'])
     pref, ppo = spec.preference, spec.ppo
     assert (pref.ensemble_size, pref.keep, pref.n_min, pref.n_max) == (9, 3, 30, 90)
     assert (pref.alpha, pref.epsilon, pref.dataset_size, pref.relabel_interval) == (1.3, 0.15, 500, 100)
+    assert (pref.initial_pairs, pref.pairs_per_iteration) == (500, 1)
     assert (pref.layers, pref.embed_dim, pref.heads) == (6, 128, 8)
     assert (spec.prompt.segment_length, spec.prompt.pairs_per_prompt, spec.llm.samples) == (24, 5, 15)
     assert ppo.actor_hidden == [512, 256, 128] and ppo.clip_param == 0.2 and ppo.num_steps_per_env == 24
     assert spec.sim.policy_dt == pytest.approx(0.02)
+    cpu = load_task(TASKS / "plane.toml")  # our defaults: sized for a 2-core CPU, each value says why
+    assert (cpu.preference.ensemble_size, cpu.preference.layers, cpu.preference.relabel_interval) == (5, 2, 20)
+    assert cpu.ppo.actor_hidden == [256, 128, 64] and cpu.reward["base_height_exp"].weight == 0.0
 
 
 def test_extends_deep_merges_child_wins() -> None:
@@ -48,7 +52,7 @@ def test_extends_deep_merges_child_wins() -> None:
     assert bounding.reward.keys() == plane.reward.keys()
     assert any(c.metric == "sync_error" for c in bounding.teacher.criteria)
     cadence = load_task(TASKS / "cadence_high.toml")
-    assert cadence.preference.seq_len == 8 and cadence.preference.embed_dim == 128
+    assert cadence.preference.seq_len == 8 and cadence.preference.embed_dim == 32  # own, inherited
 
 
 def test_replace_drops_the_parents_table() -> None:
@@ -94,7 +98,7 @@ def test_wrong_type_and_out_of_range(task_dir: Path) -> None:
         load_task(path)
     assert err.value.key == "preference.beta" and "valid number" in err.value.message
     path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[preference]\nkeep = 12\n')
-    with pytest.raises(SpecError, match=r"keep \(12\) must not exceed ensemble_size \(9\)"):
+    with pytest.raises(SpecError, match=r"keep \(12\) must not exceed ensemble_size \(5\)"):
         load_task(path)
     path = write(task_dir / "t.toml", '[task]\nname = "t"\nextends = "plane.toml"\n[sim]\nnum_envs = 0\n')
     with pytest.raises(SpecError, match="greater than or equal to 1") as err:

@@ -18,13 +18,18 @@ PROFILES: dict[str, dict[str, Any]] = {
         # non-Markovian reward from an 8-step zero-padded window
         "preference": {"attention": "window", "layers": 6, "embed_dim": 128, "heads": 8,
                        # Algorithm 2: relabel and refit, then continue PPO with the new predictor
-                       "background": False},
+                       "background": False,
+                       # Algorithm 2 / 4.3: 500 initial pairs, 1 pair per iteration labelled every 100
+                       # iterations, members trained for 30 to 90 epochs
+                       "initial_pairs": 500, "pairs_per_iteration": 1, "relabel_interval": 100,
+                       "n_min": 30, "n_max": 90, "ensemble_size": 9, "keep": 3},
         # 4.2: the LLM itself decides which criteria matter at the robot's stage (adaptive criteria)
         "prompt": {"criteria": "adaptive"},
         # the appendix reward code: penalised contacts above 0.13 N; foot contact = vertical force > 1 N
         "sim": {"contact": {"collision_force": 0.13, "foot_contact": "vertical"}},
-        # Isaac Gym / legged_gym envs multiply every reward scale by the policy step (our default too)
-        "ppo": {"scale_by_dt": True},
+        # Isaac Gym / legged_gym envs multiply every reward scale by the policy step (our default too);
+        # rsl_rl's actor and critic of the paper's runs
+        "ppo": {"scale_by_dt": True, "actor_hidden": [512, 256, 128], "critic_hidden": [512, 256, 128]},
     },
 }
 
