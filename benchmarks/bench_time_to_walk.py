@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -82,6 +83,8 @@ def one_run(task: str, mode: str, seed: int, args: argparse.Namespace, root: Pat
     reached: dict[str, float | None] = {"minutes": None, "env_steps": None, "iteration": None}
     last: dict[str, float] = {}
     for iteration, saved, steps in checkpoints(run):
+        if iteration < args.eval_from and iteration != checkpoints(run)[-1][0]:
+            continue
         last = evaluate(run, iteration, args.episodes)
         print(f"  {mode:<5} seed {seed} it {iteration:>5} {(saved - start) / 60:6.1f} min  "
               + "  ".join(f"{k} {v:.3f}" for k, v in last.items()), flush=True)
@@ -91,10 +94,21 @@ def one_run(task: str, mode: str, seed: int, args: argparse.Namespace, root: Pat
     return {**reached, **{f"last_{k}": v for k, v in last.items()}, "run": str(run)}  # type: ignore[dict-item]
 
 
-def spread(values: list[float]) -> str:
+def machine_speed() -> float:
+    """Raw ``mujoco.batch`` policy steps/s of the plane model at 512 envs: this machine's speed today."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_env import measure
+
+    return measure(512, chunks=6, chunk_steps=5)["raw_policy_steps_s"]
+
+
+def spread(values: list[float | None], budget: float) -> str:
+    """Median and range over every seed; a seed that did not reach the criterion counts as over the budget."""
     if not values:
         return "n/a"
-    return f"{statistics.median(values):.1f} ({min(values):.1f}-{max(values):.1f})"
+    shown = [math.inf if v is None else v for v in values]
+    text = lambda v: f"> {budget:.1f}" if math.isinf(v) else f"{v:.1f}"  # noqa: E731
+    return f"{text(statistics.median(shown))} ({text(min(shown))} to {text(max(shown))})"
 
 
 def main() -> None:
@@ -105,11 +119,15 @@ def main() -> None:
     parser.add_argument("--budget-min", type=float, default=10.0, help="wall-clock budget of one run")
     parser.add_argument("--iterations", type=int, default=2000, help="iteration cap of one run")
     parser.add_argument("--eval-every", type=int, default=25, help="iterations between evaluated checkpoints")
+    parser.add_argument("--eval-from", type=int, default=0, help="skip checkpoints before this iteration")
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--set", action="append", default=[], help="KEY=VALUE passed to every lapp train")
     parser.add_argument("--run-dir", type=Path, default=None, help="keep the runs here (default: a temp dir)")
     args = parser.parse_args()
     root = args.run_dir or Path(tempfile.mkdtemp(prefix="time_to_walk_"))
+    machine = machine_speed()
+    print(f"machine: raw MuJoCo stepping of the plane model, 512 envs: {machine:.0f} policy steps/s "
+          "(minutes scale with it; compare runs of different days by env steps)")
     print(f"task {args.task}, seeds {args.seeds}, budget {args.budget_min} min, checkpoints every "
           f"{args.eval_every} it, overrides {args.set or 'none'}, runs in {root}")
     results: dict[str, list[dict[str, float | None]]] = {m: [] for m in args.modes}
@@ -118,7 +136,7 @@ def main() -> None:
             results[mode].append(one_run(args.task, mode, seed, args, root / mode))
     print(f"\n{'mode':<6}{'seed':>5}{'minutes':>9}{'env steps':>11}{'iteration':>10}{'last error':>11}"
           f"{'last td/s':>10}{'last slip':>10}{'last falls':>11}")
-    metrics: dict[str, float] = {}
+    metrics: dict[str, float] = {"machine_raw_policy_steps_s": round(machine, 1)}
     for mode, rows in results.items():
         for seed, r in zip(args.seeds, rows, strict=True):
             shown = [f"{r[k]:.1f}" if isinstance(r[k], float) else ("-" if r[k] is None else str(r[k]))
@@ -126,10 +144,17 @@ def main() -> None:
             print(f"{mode:<6}{seed:>5}{shown[0]:>9}{shown[1]:>11}{shown[2]:>10}{r['last_velocity_error']:>11.3f}"
                   f"{r['last_touchdown_rate']:>10.2f}{r['last_foot_slip']:>10.3f}{r['last_fall_rate']:>11.2f}")
         minutes = [float(r["minutes"]) for r in rows if r["minutes"] is not None]  # type: ignore[arg-type]
-        print(f"{mode}: reached in {len(minutes)}/{len(rows)} seeds; minutes median (range) {spread(minutes)}")
+        every = [None if r["minutes"] is None else float(r["minutes"]) for r in rows]  # type: ignore[arg-type]
+        print(f"{mode}: reached in {len(minutes)}/{len(rows)} seeds; minutes median (range) over all seeds "
+              f"{spread(every, args.budget_min)}")
         metrics[f"{mode}_reached"] = len(minutes)
-        if minutes:
-            metrics[f"{mode}_minutes_median"] = statistics.median(minutes)
+        median = statistics.median([math.inf if m is None else m for m in every])
+        if math.isfinite(median):  # the median seed reached it
+            steps = [math.inf if r["env_steps"] is None else float(r["env_steps"]) for r in rows]  # type: ignore[arg-type]
+            metrics[f"{mode}_minutes_median"] = round(median, 2)
+            metrics[f"{mode}_env_steps_median"] = statistics.median(steps)
+        if len(minutes) == len(rows):
+            metrics[f"{mode}_minutes_max"] = round(max(minutes), 2)
     print(json.dumps({"benchmark": "time_to_walk", "metrics": metrics}))
 
 
