@@ -19,6 +19,7 @@ import argparse
 import datetime as dt
 import json
 import math
+import operator
 import statistics
 import subprocess
 import sys
@@ -28,8 +29,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LAPP = str(Path(sys.executable).parent / "lapp")
-CRITERION = {"velocity_error": ("<", 0.1), "touchdown_rate": (">=", 1.5), "foot_slip": ("<", 0.1),
-             "fall_rate": ("==", 0.0)}
+CRITERION = {"velocity_error": (operator.lt, 0.1), "touchdown_rate": (operator.ge, 1.5),
+             "foot_slip": (operator.lt, 0.1), "fall_rate": (operator.eq, 0.0)}
 
 
 def train(task: str, mode: str, seed: int, args: argparse.Namespace, root: Path) -> tuple[Path, float]:
@@ -62,8 +63,7 @@ def evaluate(run: Path, iteration: int, episodes: int) -> dict[str, float]:
 
 
 def meets(metrics: dict[str, float]) -> bool:
-    ops = {"<": lambda a, b: a < b, ">=": lambda a, b: a >= b, "==": lambda a, b: a == b}
-    return all(ops[op](metrics[name], bound) for name, (op, bound) in CRITERION.items())
+    return all(op(metrics[name], bound) for name, (op, bound) in CRITERION.items())
 
 
 def checkpoints(run: Path) -> list[tuple[int, float, int]]:
@@ -82,8 +82,9 @@ def one_run(task: str, mode: str, seed: int, args: argparse.Namespace, root: Pat
     run, start = train(task, mode, seed, args, root)
     reached: dict[str, float | None] = {"minutes": None, "env_steps": None, "iteration": None}
     last: dict[str, float] = {}
-    for iteration, saved, steps in checkpoints(run):
-        if iteration < args.eval_from and iteration != checkpoints(run)[-1][0]:
+    saved_checkpoints = checkpoints(run)
+    for iteration, saved, steps in saved_checkpoints:
+        if iteration < args.eval_from and iteration != saved_checkpoints[-1][0]:
             continue
         last = evaluate(run, iteration, args.episodes)
         print(f"  {mode:<5} seed {seed} it {iteration:>5} {(saved - start) / 60:6.1f} min  "
@@ -102,11 +103,16 @@ def machine_speed() -> float:
     return measure(512, chunks=6, chunk_steps=5)["raw_policy_steps_s"]
 
 
+def over_budget(values: list[float | None]) -> list[float]:
+    """A seed that did not reach the criterion counts as infinitely slow."""
+    return [math.inf if v is None else v for v in values]
+
+
 def spread(values: list[float | None], budget: float) -> str:
-    """Median and range over every seed; a seed that did not reach the criterion counts as over the budget."""
+    """Median and range over every seed; a seed that did not reach the criterion shows as over the budget."""
     if not values:
         return "n/a"
-    shown = [math.inf if v is None else v for v in values]
+    shown = over_budget(values)
     text = lambda v: f"> {budget:.1f}" if math.isinf(v) else f"{v:.1f}"  # noqa: E731
     return f"{text(statistics.median(shown))} ({text(min(shown))} to {text(max(shown))})"
 
@@ -143,18 +149,17 @@ def main() -> None:
                      for k in ("minutes", "env_steps", "iteration")]
             print(f"{mode:<6}{seed:>5}{shown[0]:>9}{shown[1]:>11}{shown[2]:>10}{r['last_velocity_error']:>11.3f}"
                   f"{r['last_touchdown_rate']:>10.2f}{r['last_foot_slip']:>10.3f}{r['last_fall_rate']:>11.2f}")
-        minutes = [float(r["minutes"]) for r in rows if r["minutes"] is not None]  # type: ignore[arg-type]
-        every = [None if r["minutes"] is None else float(r["minutes"]) for r in rows]  # type: ignore[arg-type]
-        print(f"{mode}: reached in {len(minutes)}/{len(rows)} seeds; minutes median (range) over all seeds "
-              f"{spread(every, args.budget_min)}")
-        metrics[f"{mode}_reached"] = len(minutes)
-        median = statistics.median([math.inf if m is None else m for m in every])
+        minutes: list[float | None] = [r["minutes"] for r in rows]
+        reached = sum(m is not None for m in minutes)
+        print(f"{mode}: reached in {reached}/{len(rows)} seeds; minutes median (range) over all seeds "
+              f"{spread(minutes, args.budget_min)}")
+        metrics[f"{mode}_reached"] = reached
+        median = statistics.median(over_budget(minutes))
         if math.isfinite(median):  # the median seed reached it
-            steps = [math.inf if r["env_steps"] is None else float(r["env_steps"]) for r in rows]  # type: ignore[arg-type]
             metrics[f"{mode}_minutes_median"] = round(median, 2)
-            metrics[f"{mode}_env_steps_median"] = statistics.median(steps)
-        if len(minutes) == len(rows):
-            metrics[f"{mode}_minutes_max"] = round(max(minutes), 2)
+            metrics[f"{mode}_env_steps_median"] = statistics.median(over_budget([r["env_steps"] for r in rows]))
+        if reached == len(rows):
+            metrics[f"{mode}_minutes_max"] = round(max(over_budget(minutes)), 2)
     print(json.dumps({"benchmark": "time_to_walk", "metrics": metrics}))
 
 
