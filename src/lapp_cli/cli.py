@@ -157,15 +157,20 @@ def train(
     device: Annotated[str | None, typer.Option(help="cpu or cuda (train.device).")] = None,
     run_dir: Annotated[Path | None, typer.Option("--run-dir", help="Root folder of runs (train.run_dir).")] = None,
     resume: Annotated[str | None, typer.Option(help="Continue a run: its folder, or 'latest'.")] = None,
+    init_from: Annotated[str | None, typer.Option("--init-from", help="Start the policy from another run: "
+                                                  "RUN or RUN:CHECKPOINT (train.init_from).")] = None,
     no_preference: Annotated[bool, typer.Option("--no-preference", help="PPO baseline: no labeller, no "
                                                 "predictor (preference.enabled = false).")] = False,
     paper: Annotated[bool, typer.Option("--paper", help="The paper's method exactly (task.profile = "
                                         "\"paper\"; README: Fidelity); --set still wins.")] = False,
 ) -> None:
     """Train a policy: collect -> label -> fit -> PPO, with checkpoints you can --resume."""
+    if resume is not None and init_from is not None:
+        raise SpecError(None, "--init-from", "starts a new run and --resume continues one: give one of them")
     overrides = [*(['task.profile="paper"'] if paper else []), *(set_ or [])]
     for key, value in (("sim.seed", seed), ("sim.num_envs", num_envs), ("train.iterations", iterations),
-                       ("llm.labeller", llm), ("train.device", device), ("train.run_dir", run_dir)):
+                       ("llm.labeller", llm), ("train.device", device), ("train.run_dir", run_dir),
+                       ("train.init_from", init_from)):
         if value is not None:
             overrides.append(f"{key}={_toml_value(value)}")
     if no_preference:

@@ -482,6 +482,11 @@ class TrainSpec(Strict):
     torch_threads: int = Field(2, ge=1, description="threads torch uses for the PPO update and predictor fits "
                                "(rollouts run torch on one thread beside MuJoCo's); measure on your machine "
                                "(README: Benchmarks)")
+    init_from: str | None = Field(None, description="start the policy from another run's checkpoint: "
+                                  "'RUN' (its newest) or 'RUN:CHECKPOINT' (iterations done); a fresh "
+                                  "predictor, dataset, optimizer and iteration 0 (lapp train --init-from)")
+    init_critic: bool = Field(False, description="with init_from: also copy the critic (false: a fresh "
+                              "critic, since the source's values are for its own reward)")
 
 
 class SuccessCondition(Strict):

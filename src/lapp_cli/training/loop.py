@@ -94,6 +94,20 @@ class Trainer:
         """Load everything a checkpoint holds; the next iteration continues after it."""
         self.iteration = self.checkpointer.restore(checkpoint, self.runner, self.schedule)
 
+    def init_from_source(self) -> None:
+        """A new run's policy from another run's checkpoint (train.init_from); everything else starts fresh."""
+        from lapp_cli.training.init_from import check_fits, find_source, load_initial_weights
+
+        try:
+            source = find_source(str(self.spec.train.init_from), root=self.spec.train.run_dir)
+            check_fits(source, self.spec)
+            load_initial_weights(self.runner, source, self.spec.train.init_critic)
+        except BaseException:
+            self.env.close()
+            raise
+        parts = "actor and critic" if self.spec.train.init_critic else "actor (a fresh critic)"
+        self.log(f"initialised the {parts} from {source.recorded}; starting at iteration 1")
+
     # ------------------------------------------------------------------ the loop
     def train(self, resume_from: Path | None = None) -> Path:
         spec, schedule = self.spec, self.schedule
@@ -105,6 +119,8 @@ class Trainer:
                 raise
             self.log(f"resumed from {resume_from}: {self.iteration + 1} iterations done, continuing at iteration "
                      f"{self.iteration + 2}")
+        elif spec.train.init_from is not None:
+            self.init_from_source()
         schedule.make_labeller()
         self.logger.open()
         stop = _StopFlag()

@@ -63,6 +63,16 @@ def check_labeller_ready(spec: TaskSpec) -> None:
         raise SpecError(getattr(spec, "_source", None), exc.key, str(exc)) from None
 
 
+def resolve_init_source(spec: TaskSpec) -> str:
+    """``train.init_from`` as the folder and checkpoint it names now (``latest`` moves on as the source trains),
+    after checking that the source's networks fit this task (a SpecError names each difference)."""
+    from lapp_cli.training.init_from import check_fits, find_source
+
+    source = find_source(str(spec.train.init_from), root=spec.train.run_dir)
+    check_fits(source, spec)
+    return source.recorded
+
+
 def run_training(task: str | None, overrides: list[str], resume: str | None, console: Console) -> int:
     from lapp_cli.tasks import resolve_task
 
@@ -74,6 +84,8 @@ def run_training(task: str | None, overrides: list[str], resume: str | None, con
             raise SpecError(None, "TASK", "give a task name or file, or --resume RUN")
         spec = load_task(resolve_task(task), overrides)
         check_labeller_ready(spec)
+        if spec.train.init_from is not None:  # checked before a run folder exists; recorded resolved
+            spec.train.init_from = resolve_init_source(spec)
         check_writable(spec.train.run_dir, "train.run_dir (--run-dir)", directory=True)
         run = _new_run(spec)
     with run.lock(log=lambda message: _say(console, message)):

@@ -1,0 +1,125 @@
+"""Warm starts: a new run whose policy begins as another run's checkpoint (``train.init_from``).
+
+Copied: the actor, which in rsl_rl holds the action noise and the observation normaliser too, and the
+critic when ``train.init_critic``.  Not copied: the optimizer, the iteration count, the predictor, the
+dataset and the pairs; the new run learns its own reward from iteration 0 (a jump policy becomes the start
+of a backflip, a plane policy the start of a slippery floor).
+
+The two specs' layouts are compared before anything is loaded: a policy fed another observation order or
+scale, or driving its joints in other units, loads without error and then acts as noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.models import ObsTerm, TaskSpec
+from lapp_cli.training.rundir import RunDir, load_runner_state
+
+KEY = "train.init_from"
+
+
+@dataclass(frozen=True)
+class InitSource:
+    run: RunDir
+    checkpoint: Path
+    spec: TaskSpec  # the source run's own spec
+
+    @property
+    def recorded(self) -> str:
+        """What the new run's spec keeps: the source folder, absolute, and the checkpoint it started from."""
+        return f"{self.run.path.resolve()}:{int(self.checkpoint.name)}"
+
+
+def split_source(value: str) -> tuple[str, str]:
+    """'RUN:250' -> ('RUN', '250'); 'RUN' and 'RUN:latest' -> ('RUN', 'latest')."""
+    run, sep, which = value.rpartition(":")
+    if sep and run and (which.isdigit() or which == "latest"):
+        return run, which
+    return value, "latest"
+
+
+def find_source(value: str, root: str | Path = "runs") -> InitSource:
+    """The run and complete checkpoint ``value`` names (``latest`` as a run: the newest under ``root``)."""
+    from lapp_cli.spec import load_task
+
+    run_text, which = split_source(value)
+    try:
+        run = RunDir.find(run_text, root=root)
+        checkpoint = run.checkpoint(which)
+        spec = load_task(run.spec_file, from_run=True)
+    except SpecError as exc:
+        where = ": ".join(part for part in (exc.file, exc.key) if part)
+        raise SpecError(None, KEY, f"{value!r}: {where + ': ' if where else ''}{exc.message}") from None
+    return InitSource(run, checkpoint, spec)
+
+
+def _obs_layout(terms: list[ObsTerm], robot: str) -> list[tuple[str, int, float]]:
+    from lapp_cli.state import schema_for
+
+    schema = schema_for(robot)
+    return [(t.name, schema[t.name].size if t.name in schema else 0, float(t.scale)) for t in terms]
+
+
+def _layout_difference(kind: str, there: list[tuple[str, int, float]], here: list[tuple[str, int, float]]
+                       ) -> str | None:
+    """The first way two observation layouts differ, in words; None when they are the same."""
+    names_there, names_here = [n for n, _, _ in there], [n for n, _, _ in here]
+    missing = [n for n in names_there if n not in names_here]
+    extra = [n for n in names_here if n not in names_there]
+    if missing or extra:
+        parts = ([f"the source also has {', '.join(missing)}"] if missing else []) + \
+                ([f"this task also has {', '.join(extra)}"] if extra else [])
+        return f"{kind} terms differ ({'; '.join(parts)})"
+    if names_there != names_here:
+        return f"{kind} order differs (source: {', '.join(names_there)}; here: {', '.join(names_here)})"
+    for (name, size_a, scale_a), (_, size_b, scale_b) in zip(there, here, strict=True):
+        if size_a != size_b:
+            return f"{kind}.{name} has {size_a} values in the source, {size_b} here"
+        if scale_a != scale_b:
+            return f"{kind}.{name} scale is {scale_a:g} in the source, {scale_b:g} here"
+    return None
+
+
+def layout_differences(source: TaskSpec, target: TaskSpec, critic: bool) -> list[str]:
+    """Every reason the source's networks cannot drive ``target``'s env as they drove their own."""
+    from lapp_cli.state import schema_for
+
+    out: list[str] = []
+    if source.sim.robot != target.sim.robot:
+        return [f"sim.robot is {source.sim.robot!r} in the source, {target.sim.robot!r} here"]
+    actions = schema_for(target.sim.robot)["actions"].size
+    scale_a, scale_b = source.sim.control.action_scale, target.sim.control.action_scale
+    if scale_a != scale_b:
+        out.append(f"sim.control.action_scale is {scale_a:g} in the source, {scale_b:g} here "
+                   f"(the {actions} actions would mean other joint targets)")
+    pairs = [("observation.policy", source.observation.policy, target.observation.policy)]
+    if critic:
+        pairs.append(("observation.critic", source.observation.critic or source.observation.policy,
+                      target.observation.critic or target.observation.policy))
+    for kind, there, here in pairs:
+        why = _layout_difference(kind, _obs_layout(there, source.sim.robot), _obs_layout(here, target.sim.robot))
+        if why:
+            out.append(why)
+    nets = ["actor_hidden", "activation", "empirical_normalization"] + (["critic_hidden"] if critic else [])
+    for name in nets:
+        a, b = getattr(source.ppo, name), getattr(target.ppo, name)
+        if a != b:
+            out.append(f"ppo.{name} is {a} in the source, {b} here")
+    return out
+
+
+def check_fits(source: InitSource, target: TaskSpec) -> None:
+    """SpecError naming every layout difference (exit 2 in the CLI), before any run folder is created."""
+    diffs = layout_differences(source.spec, target, target.train.init_critic)
+    if diffs:
+        raise SpecError(None, KEY, f"the policy of {source.recorded} does not fit this task: " + "; ".join(diffs))
+
+
+def load_initial_weights(runner: Any, source: InitSource, critic: bool) -> None:
+    """The source checkpoint's actor (and critic) into ``runner``; optimizer and iteration stay fresh."""
+    load_runner_state(runner, source.checkpoint / "policy.pt",
+                      {"actor": True, "critic": critic, "optimizer": False, "iteration": False})
