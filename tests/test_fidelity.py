@@ -35,10 +35,11 @@ def test_the_paper_profile_sets_every_paper_choice_over_the_task_file(task: Path
     for key, value in expected.items():
         assert resolved(spec, key) == value, key
     assert spec.task.profile == "paper" and spec.model_dump()["task"]["profile"] == "paper"  # saved with the run
-    assert template_path(spec).name == f"{task.stem}.adaptive.md"
     default = load_task(task)
+    ours = template_path(default)  # the task's own prompt, or the one of the task it varies (plane_transfer)
+    assert template_path(spec).name == f"{ours.stem}.adaptive.md"
     assert default.task.profile == "lapp" and default.preference.attention == "banded"
-    assert default.prompt.criteria == "staged" and template_path(default).name == f"{task.stem}.md"
+    assert default.prompt.criteria == "staged" and ours.name in (f"{task.stem}.md", "plane.md")
 
 
 def test_set_wins_over_the_profile_and_the_profile_over_the_task_file() -> None:
