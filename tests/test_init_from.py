@@ -144,3 +144,17 @@ def test_a_source_names_its_checkpoint_after_the_last_colon() -> None:
     assert split_source("runs/jump/a:b") == ("runs/jump/a:b", "latest")
     assert split_source("runs/jump/run") == ("runs/jump/run", "latest")
     assert split_source("runs/jump/run:latest") == ("runs/jump/run", "latest")
+
+
+def test_a_plane_policy_fine_tunes_on_the_slippery_bouncy_transfer_floor(tmp_path: Path, source_run: RunDir) -> None:
+    spec = _spec(tmp_path, f"train.init_from={str(source_run.path)!r}", "train.iterations=2",
+                 task="plane_transfer.toml")
+    trainer = Trainer(spec, _new_run(spec), log=lambda _msg: None)
+    model, feet = trainer.env.backend.model, trainer.env.backend._foot_geoms
+    plane = load_task(TASKS / "plane.toml")
+    assert spec.sim.terrain.friction == 0.01 and spec.sim.terrain.restitution == 0.9
+    assert (model.geom_friction[feet, 0] < 0.05).all()  # the feet slide ...
+    assert (model.geom_solref[feet] < 0).all()  # ... and bounce: the direct (-stiffness, -damping) form
+    assert plane.sim.terrain.friction == 1.0 and plane.sim.terrain.restitution == 0.0
+    final = trainer.train()
+    assert final.name == "000002" and trainer.iteration == 1
