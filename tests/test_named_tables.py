@@ -37,7 +37,8 @@ def problems(path: Path, overrides: list[str] | None = None) -> list[tuple[str |
 
 ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("prompt", "adaptive_template"): None,
                ("preference", "attention"): "banded", ("ppo", "scale_by_dt"): True,
-               ("ppo", "only_positive_env_reward"): False,
+               ("ppo", "only_positive_env_reward"): False, ("train", "init_from"): None,
+               ("train", "init_critic"): False,
                ("sim", "contact"): models.ContactSpec().model_dump(mode="json")}
 
 
@@ -52,6 +53,10 @@ CHANGED_DEFAULTS = {
     ("sim", "commands"): {"lin_vel_x": ([0.0, 2.2], [0.0, 1.5])},
     ("reward", "base_height_exp"): {"weight": (1.0, 0.0)},
 }
+# Issue 15: the backflip's Euler attitude terms, world-frame rates and Euler pitch progress, each swapped for
+# the one that stays put through a flip (tests/test_flip_attitude.py).
+FLIP_SAFE_TERMS = {"roll_sq": "flip_roll_sq", "yaw_sq": "flip_yaw_sq", "roll_rate_sq": "ang_vel_x",
+                   "yaw_rate_sq": "ang_vel_z", "pitch_progress": "flip_progress"}
 PLANE_DESCRIPTION = "Go2 locomotion on a flat plane, tracking a forward velocity command in [0, 1.5] m/s"
 
 
@@ -113,6 +118,9 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
     view = consumer_view(load_task(TASKS / f"{name}.toml"))
     if name == "backflip":  # shown to the LLM on purpose since: the pitch counted through full turns
         view["llm"] = [v for v in view["llm"] if v[0] != "base_pitch_unwrapped"]
+        reward = old["rest"]["reward"]  # on purpose since (issue 15): the same weights on terms a flip can't trip
+        for was, now in FLIP_SAFE_TERMS.items():
+            reward[now] = reward.pop(was)
     assert view == old
 
 
