@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -20,7 +19,7 @@ import numpy as np
 import torch
 from lapp_backends.base import StepResult
 from lapp_backends.robots import default_joint_angles
-from lapp_backends.rotations import from_pitch, gravity_in_body, rotate_inverse, rpy
+from lapp_backends.rotations import flip_rpy, from_pitch, gravity_in_body, rotate_inverse, rpy
 
 from lapp_cli.spec.models import TERMINATION_READS
 
@@ -61,15 +60,32 @@ def update_previous_step_entries(state: dict[str, Tensor], last_joint_vel: Tenso
         update_feet_air(state, last_contact, dt)
     if "base_height_max" in state:
         torch.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
-    if "base_pitch_unwrapped" in state:  # the step's change of pitch, taken the short way round
-        turn = pitch_angle(state["projected_gravity"]) - state["base_pitch_unwrapped"][:, 0]
-        state["base_pitch_unwrapped"][:, 0] += torch.remainder(turn + math.pi, 2 * math.pi) - math.pi
+    if "base_pitch_unwrapped" in state:  # the step's turn about the lateral axis: no angle jumps in a roll
+        state["base_pitch_unwrapped"][:, 0] += lateral_turn(state["last_projected_gravity"],
+                                                            state["projected_gravity"], state["base_ang_vel"], dt)
 
 
 def pitch_angle(gravity: Tensor) -> Tensor:
     """Pitch about the body y axis in (-pi, pi] from projected gravity (sin p, ., -cos p); unlike the ZYX Euler
     pitch it runs on through 90 degrees, as a flip does."""
     return torch.atan2(gravity[:, 0], -gravity[:, 2])
+
+
+def lateral_turn(last_gravity: Tensor, gravity: Tensor, ang_vel: Tensor, dt: float) -> Tensor:
+    """The body's turn about its lateral (y) axis over one policy step, rad (positive nose down).
+
+    Gravity seen from the body turns against the body, so the shortest turn taking ``last_gravity`` to
+    ``gravity`` is the body's turn about every axis across gravity: exact for a flip at any heading.  Its
+    turn about the vertical, which gravity cannot see, comes from the body rate ``ang_vel``; it has a share
+    on the lateral axis only while that axis is tilted.  A roll or a yaw adds ~0, where the change of
+    ``pitch_angle`` jumps by pi each time a roll stands the lateral axis upright.
+    """
+    axis = torch.linalg.cross(last_gravity, gravity, dim=1)
+    sin = axis.norm(dim=1)
+    angle = torch.atan2(sin, (last_gravity * gravity).sum(dim=1))
+    across = -axis[:, 1] * angle / sin.clamp(min=1e-12)  # the body turns the opposite way to gravity
+    vertical = (ang_vel * gravity).sum(dim=1) * dt * gravity[:, 1]
+    return across + vertical
 
 
 def terminated(termination: TerminationSpec, state: dict[str, Tensor]) -> Tensor:
@@ -147,20 +163,21 @@ def start_episodes(state: dict[str, Tensor], rows: Tensor, last_joint_vel: Tenso
                  "feet_touchdown", "time"):
         if name in state:
             state[name][rows] = 0.0
+    if "base_height_max" in state:
+        state["base_height_max"][rows] = state["base_height"][rows]
+    if "base_pitch_unwrapped" in state:  # before the previous-step copies: one of them is of it
+        state["base_pitch_unwrapped"][rows, 0] = pitch_angle(state["projected_gravity"][rows])
     for name, source in PREVIOUS_STEP.items():
         if name in state:
             state[name][rows] = state[source][rows]
-    if "base_height_max" in state:
-        state["base_height_max"][rows] = state["base_height"][rows]
-    if "base_pitch_unwrapped" in state:
-        state["base_pitch_unwrapped"][rows, 0] = pitch_angle(state["projected_gravity"][rows])
     if "joint_vel" in state:
         last_joint_vel[rows] = state["joint_vel"][rows]
     if "feet_contacts" in state:
         last_contact[rows] = state["feet_contacts"][rows] > 0
 
 
-PREVIOUS_STEP = {"last_base_rpy": "base_rpy", "last_projected_gravity": "projected_gravity"}  # entry: source
+PREVIOUS_STEP = {"last_base_rpy": "base_rpy", "last_projected_gravity": "projected_gravity",  # entry: source
+                 "last_base_pitch_unwrapped": "base_pitch_unwrapped"}
 
 
 def begin_step(state: dict[str, Tensor], actions: Tensor, control: ControlSpec, last_joint_vel: Tensor) -> None:
@@ -425,6 +442,7 @@ class BackendCore:
         put("base_ang_vel_world", lambda: raw.ang_vel_world)
         put("projected_gravity", lambda: gravity_in_body(quat))
         put("base_rpy", lambda: rpy(quat))
+        put("base_flip_rpy", lambda: flip_rpy(quat))
         if "ground_height" in s or "base_height" in s:
             ground = self.terrain.height(pos[:, 0], pos[:, 1])
             put("ground_height", lambda: ground[:, None])

@@ -41,6 +41,19 @@ def rpy(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=1)
 
 
+def flip_rpy(q: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (n, 3) of q (n, 4) as intrinsic z-x-y Euler angles: yaw, then roll, then pitch about
+    the body y axis last.  Roll is the tilt of the body's lateral (y) axis out of the horizontal, yaw that
+    axis' heading and pitch the turn about it on the whole circle (-pi, pi]; a flip about the body y axis
+    moves the pitch alone, where the ZYX angles of ``rpy`` fold the pitch at 90 degrees and jump roll and
+    yaw by pi.  Singular only with the lateral axis vertical (roll +-90 degrees)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arcsin(np.clip(2.0 * (y * z + w * x), -1.0, 1.0))  # world z of the body y axis
+    pitch = np.arctan2(2.0 * (w * y - x * z), 1.0 - 2.0 * (x * x + y * y))  # -(world z of x), world z of z
+    yaw = np.arctan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (x * x + z * z))  # -(world x of y), world y of y
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
 def from_pitch(pitch: np.ndarray) -> np.ndarray:
     """Quaternions (n, 4) of rotations by ``pitch`` about the y axis."""
     half = 0.5 * pitch

@@ -38,7 +38,8 @@ def backflip():
 
 def episode(steps: int, contacts: list[list[int]] | None = None, vx: float = 1.0, command: float = 1.5,
             pitch: np.ndarray | None = None, slip: float = 0.0, base_contact: float = 0.0) -> dict[str, np.ndarray]:
-    """A constructed episode: contacts repeat their pattern; pitch (rad) sets projected gravity."""
+    """A constructed episode: contacts repeat their pattern; pitch (rad) sets projected gravity and the
+    unwrapped pitch (a turn about the lateral axis alone)."""
     pattern = np.asarray(contacts if contacts is not None else [[1, 1, 1, 1]], dtype=np.float32)
     c = np.resize(pattern, (steps, 4))
     p = np.zeros(steps) if pitch is None else np.asarray(pitch)
@@ -49,6 +50,7 @@ def episode(steps: int, contacts: list[list[int]] | None = None, vx: float = 1.0
         "base_lin_vel": np.tile([vx, 0.0, 0.0], (steps, 1)),
         "command": np.tile([command, 0.0, 0.0], (steps, 1)),
         "projected_gravity": gravity,
+        "base_pitch_unwrapped": p[:, None],
         "base_contact": np.full((steps, 1), base_contact),
     }
 

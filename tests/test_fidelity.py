@@ -66,7 +66,8 @@ def test_both_prompt_styles_render_and_validate(task: Path, criteria: str) -> No
 def test_the_unwrapped_pitch_counts_on_through_a_full_backward_flip() -> None:
     """base_pitch_unwrapped falls by 2 pi over one backward turn, where the Euler pitch folds at 90 deg."""
     n, steps, rate = 2, 40, -2 * math.pi / 40  # one full backward turn in 40 steps
-    state = {"projected_gravity": torch.zeros(n, 3), "base_pitch_unwrapped": torch.zeros(n, 1),
+    state = {"projected_gravity": torch.zeros(n, 3), "last_projected_gravity": torch.zeros(n, 3),
+             "base_ang_vel": torch.zeros(n, 3), "base_pitch_unwrapped": torch.zeros(n, 1),
              "actions": torch.zeros(n, 12)}
 
     def gravity(pitch: float) -> torch.Tensor:  # body-frame gravity of a pure pitch: (sin p, 0, -cos p)
@@ -75,6 +76,7 @@ def test_the_unwrapped_pitch_counts_on_through_a_full_backward_flip() -> None:
     state["projected_gravity"][:] = gravity(0.1)
     start_episodes(state, torch.arange(n), torch.zeros(n, 12), torch.zeros(n, 4, dtype=torch.bool))
     for k in range(1, steps + 1):
+        state["last_projected_gravity"].copy_(state["projected_gravity"])  # as begin_step keeps it
         state["projected_gravity"][:] = gravity(0.1 + rate * k)
         update_previous_step_entries(state, torch.zeros(n, 12), torch.zeros(n, 4, dtype=torch.bool), 0.02)
     torch.testing.assert_close(state["base_pitch_unwrapped"][:, 0], torch.full((n,), 0.1 - 2 * math.pi))

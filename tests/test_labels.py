@@ -84,6 +84,7 @@ def walk(n: int, *, vx: float = 1.0, command: float = 1.0, contacts: np.ndarray 
         "base_height": np.broadcast_to(np.asarray(height, dtype=float), (T,))[:, None],
         "base_rpy": np.stack([np.zeros(T), np.clip(p, -1.5, 1.5), np.zeros(T)], axis=-1),
         "projected_gravity": gravity,
+        "base_pitch_unwrapped": p[:, None],
         "feet_contacts": contacts,
         "feet_slip_speed": np.zeros((T, 4)),
     }

@@ -121,33 +121,28 @@ def test_posture_metrics():
     np.testing.assert_allclose(metric("upright", projected_gravity=g, threshold=0.7), [3 / 5])
 
 
-def gravity_in_body(pitch: np.ndarray, roll: float = 0.0) -> np.ndarray:
-    """Projected gravity R^T (0, 0, -1) for the rotation R = R_x(roll) R_y(pitch) of the base."""
+def gravity_in_body(pitch: np.ndarray) -> np.ndarray:
+    """Projected gravity R^T (0, 0, -1) for the rotation R = R_y(pitch) of the base."""
     out = []
     for p in pitch:
         ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-        rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
-        r = ry @ rx
-        out.append(r.T @ np.array([0.0, 0.0, -1.0]))
+        out.append(ry.T @ np.array([0.0, 0.0, -1.0]))
     return np.array(out)
 
 
 @covers("backflip_rotation")
-def test_backflip_rotation_from_unwrapped_pitch():
+def test_backflip_rotation_is_the_largest_drop_of_the_unwrapped_pitch_below_its_start():
     # R_y with a negative angle lifts the nose: body x axis gets a positive world z component
     nose = np.array([[np.cos(-0.3), 0, np.sin(-0.3)], [0, 1, 0], [-np.sin(-0.3), 0, np.cos(-0.3)]])[:, 0]
     assert nose[2] > 0
     turns = -np.linspace(0.0, 2.5 * np.pi, 200)  # 1.25 backward turns, 0.04 rad per step
-    g_back = gravity_in_body(turns)
-    g_fwd = gravity_in_body(-turns)
-    g_half_back = gravity_in_body(np.concatenate([turns[:100], turns[99::-1]]))  # out to 224 deg and back
-    g_rolled = gravity_in_body(turns, roll=0.2)
-    seg = batch(g_back, g_fwd, g_half_back, g_rolled)
-    got = metric("backflip_rotation", projected_gravity=seg)
-    np.testing.assert_allclose(got[:3], [450.0, 0.0, -np.degrees(turns[99])], atol=1e-3)
-    assert got[3] == pytest.approx(450.0, abs=1e-3)  # a little roll changes nothing in the sagittal plane
-    # Euler pitch folds back at 90 deg; the unwrapped pitch keeps counting
-    np.testing.assert_allclose(unwrapped_pitch(g_back), turns, atol=1e-6)
+    half_back = np.concatenate([turns[:100], turns[99::-1]])  # out to 224 deg and back
+    pitch = batch(*(p[:, None] for p in (turns, -turns, half_back, turns + 1.0)))
+    got = metric("backflip_rotation", base_pitch_unwrapped=pitch)
+    np.testing.assert_allclose(got, [450.0, 0.0, -np.degrees(turns[99]), 450.0], atol=1e-3)
+    # the plots' pitch from gravity: Euler pitch folds back at 90 deg; this one keeps counting (rolls and
+    # flips through an upright lateral axis are tests/test_flip_attitude.py's, on the backend's fill)
+    np.testing.assert_allclose(unwrapped_pitch(gravity_in_body(turns)), turns, atol=1e-6)
 
 
 @covers("base_contact_rate", "collision_rate")

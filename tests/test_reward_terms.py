@@ -91,6 +91,7 @@ FORMULAS = {
     "lin_vel_z": ({}, lambda s: s["base_lin_vel"][:, 2] ** 2),
     "ang_vel_xy": ({}, lambda s: s["base_ang_vel"][:, 0] ** 2 + s["base_ang_vel"][:, 1] ** 2),
     "ang_vel_x": ({}, lambda s: s["base_ang_vel"][:, 0] ** 2),
+    "ang_vel_z": ({}, lambda s: s["base_ang_vel"][:, 2] ** 2),
     "orientation": ({}, lambda s: s["projected_gravity"][:, 0] ** 2 + s["projected_gravity"][:, 1] ** 2),
     "gravity_xy": ({}, lambda s: s["projected_gravity"][:, 0] ** 2 + s["projected_gravity"][:, 1] ** 2),
     "gravity_y": ({}, lambda s: s["projected_gravity"][:, 1] ** 2),
@@ -118,11 +119,14 @@ FORMULAS = {
     "roll_sq": ({}, lambda s: s["base_rpy"][:, 0] ** 2),
     "pitch_sq": ({}, lambda s: s["base_rpy"][:, 1] ** 2),
     "yaw_sq": ({}, lambda s: s["base_rpy"][:, 2] ** 2),
+    "flip_roll_sq": ({}, lambda s: s["base_flip_rpy"][:, 0] ** 2),
+    "flip_yaw_sq": ({}, lambda s: s["base_flip_rpy"][:, 2] ** 2),
     "lin_vel_z_world_sq": ({}, lambda s: s["base_lin_vel_world"][:, 2] ** 2),
     "lin_vel_x_forward_sq": ({}, lambda s: relu(s["base_lin_vel_world"][:, 0]) ** 2),
     "pitch_rate": ({}, expected_pitch_rate),
     "pitch_progress": ({}, lambda s: relu(wrap(s["base_rpy"][:, 1].astype(np.float64)
                                                - s["last_base_rpy"][:, 1]))),
+    "flip_progress": ({}, lambda s: relu(s["last_base_pitch_unwrapped"][:, 0] - s["base_pitch_unwrapped"][:, 0])),
     "gravity_rotation": ({}, expected_gravity_rotation),
 }
 

@@ -160,22 +160,23 @@ def max_height(seg: Segment, dt: float) -> np.ndarray:
 
 
 def unwrapped_pitch(projected_gravity: np.ndarray) -> np.ndarray:
-    """(..., T, 3) -> (..., T) pitch in rad, continuous over full turns.
+    """(..., T, 3) -> (..., T) pitch in rad, continuous over full turns, for plots of a flip.
 
     Body-frame gravity is (sin p, ., -cos p) for pitch p, so atan2(g_x, -g_z) recovers p on the whole
-    circle (Euler pitch folds back at +-90 deg); unwrapping along time then counts whole turns.
+    circle (Euler pitch folds back at +-90 deg); unwrapping along time then counts whole turns.  A roll
+    through 90 deg flips that angle by pi, so ``backflip_rotation`` counts ``base_pitch_unwrapped`` instead.
     """
     g = np.asarray(projected_gravity, dtype=np.float64)
     return np.unwrap(np.arctan2(g[..., 0], -g[..., 2]), axis=-1)
 
 
-@METRICS.register(requires=("projected_gravity",))
+@METRICS.register(requires=("base_pitch_unwrapped",))
 def backflip_rotation(seg: Segment, dt: float) -> np.ndarray:
-    """Largest backward (nose-up) rotation from the first step, degrees, from the unwrapped pitch; >= 0.
-
-    Positive pitch is nose down, so backward rotation is the drop of the unwrapped pitch below its start.
+    """Largest backward (nose-up) rotation about the body's lateral (y) axis from the first step, degrees;
+    >= 0.  Positive pitch is nose down, so backward rotation is the drop of ``base_pitch_unwrapped`` (which
+    counts full turns and ignores rolls and yaws) below its start: a sideways roll scores ~0.
     """
-    pitch = unwrapped_pitch(seg["projected_gravity"])
+    pitch = _component(seg, "base_pitch_unwrapped", 0)
     return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
 
 

@@ -66,6 +66,14 @@ def ang_vel_x(state: State) -> Tensor:
     return state["base_ang_vel"][:, 0].square()
 
 
+@REWARD_TERMS.register(requires=("base_ang_vel",))
+def ang_vel_z(state: State) -> Tensor:
+    """Squared yaw rate, body frame (use a negative weight).  With ``ang_vel_x``: any turn but one about the
+    body y axis, 0 through a clean flip at any heading, where the world-frame rates of ``roll_rate_sq`` and
+    ``yaw_rate_sq`` see the flip itself once the heading is off 0 or the lateral axis tilts."""
+    return state["base_ang_vel"][:, 2].square()
+
+
 @REWARD_TERMS.register(requires=("projected_gravity",))
 def orientation(state: State) -> Tensor:
     """Sum of squared x/y components of projected gravity: 0 when level (use a negative weight)."""
@@ -130,6 +138,20 @@ def pitch_sq(state: State) -> Tensor:
 def yaw_sq(state: State) -> Tensor:
     """Squared base yaw angle (use a negative weight)."""
     return state["base_rpy"][:, 2].square()
+
+
+@REWARD_TERMS.register(requires=("base_flip_rpy",))
+def flip_roll_sq(state: State) -> Tensor:
+    """Squared tilt of the body's lateral (y) axis out of the horizontal (use a negative weight): ``roll_sq``
+    for a flip, whose Euler roll jumps to +-pi while the robot is upside down."""
+    return state["base_flip_rpy"][:, 0].square()
+
+
+@REWARD_TERMS.register(requires=("base_flip_rpy",))
+def flip_yaw_sq(state: State) -> Tensor:
+    """Squared heading of the body's lateral axis (use a negative weight): ``yaw_sq`` for a flip, whose
+    Euler yaw jumps to +-pi while the robot is upside down."""
+    return state["base_flip_rpy"][:, 2].square()
 
 
 @REWARD_TERMS.register(requires=("base_lin_vel_world",))
@@ -239,10 +261,22 @@ def pitch_rate(state: State, min_rate: float, max_rate: float, positive_scale: f
 
 @REWARD_TERMS.register(requires=("base_rpy", "last_base_rpy"))
 def pitch_progress(state: State) -> Tensor:
-    """Positive part of the pitch change since the last policy step, wrapped to [-pi, pi), rad."""
+    """Positive part of the Euler pitch change since the last policy step, wrapped to [-pi, pi), rad.
+
+    The Euler pitch folds at +-90 degrees: over a backward flip it rises only in the two quarters around
+    upside down, so this pays there alone; ``flip_progress`` pays the whole turn.
+    """
     delta = state["base_rpy"][:, 1] - state["last_base_rpy"][:, 1]
     delta = (delta + math.pi).remainder(2 * math.pi) - math.pi
     return delta.clamp(min=0.0)
+
+
+@REWARD_TERMS.register(requires=("base_pitch_unwrapped", "last_base_pitch_unwrapped"))
+def flip_progress(state: State) -> Tensor:
+    """Backward (nose-up) turn about the body's lateral axis since the last policy step, rad, 0 when turning
+    forward: the drop of ``base_pitch_unwrapped``, which counts on through full turns and ignores rolls and
+    yaws, so it pays in every quarter of a backward flip (use a positive weight)."""
+    return (state["last_base_pitch_unwrapped"][:, 0] - state["base_pitch_unwrapped"][:, 0]).clamp(min=0.0)
 
 
 @REWARD_TERMS.register(requires=("projected_gravity", "last_projected_gravity"),
