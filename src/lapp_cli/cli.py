@@ -329,6 +329,34 @@ def compare(
 
 
 @app.command()
+def sweep(
+    file: Annotated[Path, typer.Argument(help="Sweep file (TOML): tasks x settings x seeds, and the eval.")],
+    dir_: Annotated[Path | None, typer.Option("--dir", help="The sweep folder (default sweeps/<name>); a "
+                                              "re-run continues it.")] = None,
+    ray: Annotated[str | None, typer.Option(help="Run the trials on Ray: a cluster address, or 'local'.")] = None,
+    parallel: Annotated[int | None, typer.Option(min=1, help="Trials at once, locally (sweep.parallel).")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="List the trials and their commands; run none.")] = False,
+) -> None:
+    """Train and evaluate every trial of a sweep: locally in a process pool or on a Ray cluster; resumable."""
+    from lapp_cli.sweep.commands import run_sweep
+
+    raise typer.Exit(run_sweep(file, _console(), folder=dir_, ray=ray, parallel=parallel, dry_run=dry_run))
+
+
+@app.command()
+def report(
+    sweeps: Annotated[list[Path], typer.Argument(help="Sweep folders (what lapp sweep wrote).")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write report.md, report.json and curves.png here.")] = None,
+    metric: Annotated[str | None, typer.Option(help="Only these eval metrics, as a,b (default: all).")] = None,
+) -> None:
+    """Tables over seeds (mean ± std per task x setting and checkpoint, time to criterion) and seed-band curves."""
+    from lapp_cli.sweep.commands import run_report
+
+    raise typer.Exit(run_report(sweeps, _console(), json_out=json_out, out=out, metric=metric))
+
+
+@app.command()
 def play(
     run: Annotated[str, typer.Argument(help=_RUN_HELP)],
     checkpoint: Annotated[str, typer.Option(help=_CKPT_HELP)] = "latest",

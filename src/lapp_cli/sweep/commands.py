@@ -1,0 +1,119 @@
+"""What `lapp sweep` and `lapp report` do, with plain arguments (the CLI's typer functions call these).
+
+Every trial's task file and overrides are validated before the first one starts, so a typo in the last
+setting is one error now rather than a failed trial an hour later.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from lapp_cli.spec.errors import SpecError
+from lapp_cli.sweep.runner import INTERRUPTED, thread_overrides, train_command
+from lapp_cli.sweep.spec import SweepSpec, load_sweep
+from lapp_cli.sweep.trials import SweepDir, Trial, expand
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+
+def _say(console: Console, message: str) -> None:
+    console.print(message, markup=False, highlight=False, soft_wrap=True)
+
+
+def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
+    """Each trial's spec resolves (task found, every override valid); the warm-start source exists and fits."""
+    from lapp_cli.spec import load_task
+    from lapp_cli.tasks import resolve_task
+
+    problems: list[SpecError] = []
+    seen: set[tuple[str, str]] = set()
+    for trial in trials:
+        if (trial.task, trial.setting) in seen:  # the seed changes nothing a spec check could catch
+            continue
+        seen.add((trial.task, trial.setting))
+        overrides = [*trial.overrides, *thread_overrides(spec.sweep.threads)]
+        if spec.sweep.iterations:
+            overrides.append(f"train.iterations={spec.sweep.iterations}")
+        try:
+            task_spec = load_task(resolve_task(trial.task), overrides)
+            if spec.sweep.init_from:
+                from lapp_cli.training.init_from import check_fits, find_source
+
+                check_fits(find_source(spec.sweep.init_from, root=task_spec.train.run_dir), task_spec)
+        except SpecError as exc:
+            problems += [SpecError(file, f"settings.{trial.setting} ({trial.task})", str(p)) for p in exc.problems]
+    if problems:
+        raise SpecError.many(problems)
+
+
+def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str | None = None,
+              parallel: int | None = None, dry_run: bool = False) -> int:
+    spec = load_sweep(file)
+    if parallel is not None:
+        spec.sweep.parallel = parallel
+    trials = expand(spec)
+    check_trials(spec, trials, file)
+    folder = folder or Path("sweeps") / str(spec.sweep.name)
+    sweep = SweepDir(folder)
+    if dry_run:
+        _say(console, f"{len(trials)} trials into {folder}, {spec.parallel} at a time with {spec.sweep.threads} "
+             "thread(s) each" + (f" on Ray ({ray})" if ray else ""))
+        for trial in trials:
+            _say(console, f"  {trial.id}: " + " ".join(train_command(trial, spec, sweep.trial_dir(trial.id) / "runs",
+                                                                      None)[1:]))
+        return 0
+    from lapp_cli.io import check_writable
+
+    check_writable(folder, "--dir", directory=True)
+    trials = sweep.create(file.read_text(encoding="utf-8"), trials)
+    done = sum(t.state == "evaluated" for t in trials)
+    _say(console, f"sweep {spec.sweep.name}: {len(trials)} trials ({done} already evaluated) in {folder}")
+
+    def report(result: dict) -> None:
+        extra = f": {result['error'].splitlines()[-1][:200]}" if result.get("error") else ""
+        _say(console, f"  {result['id']}: {result['state']}{extra}")
+
+    from lapp_cli.sweep.runner import run_local, run_ray
+
+    try:
+        results = (run_ray(spec, sweep, trials, ray, report) if ray else run_local(spec, sweep, trials, report))
+    except KeyboardInterrupt:
+        _say(console, f"stopped; the trials keep their checkpoints. Continue with: lapp sweep {file} --dir {folder}")
+        return INTERRUPTED
+    states = [r["state"] for r in results]
+    _say(console, f"{states.count('evaluated')} evaluated, {states.count('failed')} failed, "
+         f"{states.count('stopped')} stopped. Tables: lapp report {folder}")
+    if "stopped" in states:
+        return INTERRUPTED
+    return 1 if "failed" in states else 0
+
+
+def run_report(folders: list[Path], console: Console, json_out: bool = False, out: Path | None = None,
+               metric: str | None = None) -> int:
+    from lapp_cli.sweep.report import curves, load_summary, markdown
+
+    if not folders:
+        raise SpecError(None, "SWEEP", "give one or more sweep folders")
+    names = [m.strip() for m in metric.split(",") if m.strip()] if metric else None
+    summary = load_summary(folders, names)
+    if json_out:
+        console.file.write(json.dumps(summary) + "\n")
+        console.file.flush()
+    else:
+        console.file.write(markdown(summary))
+        console.file.flush()
+    if out is not None:
+        from lapp_cli.io import atomic_write_text, check_writable
+
+        check_writable(out, "--out", directory=True)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "report.md", markdown(summary))
+        atomic_write_text(out / "report.json", json.dumps(summary, indent=1))
+        shown = names or sorted({m for c in summary["cells"] for p in c["checkpoints"] for m in p["metrics"]})[:4]
+        curves(summary, out / "curves.png", shown)
+        if not json_out:
+            _say(console, f"wrote {out / 'report.md'}, {out / 'report.json'}, {out / 'curves.png'}")
+    return 0

@@ -1,0 +1,294 @@
+"""`lapp sweep` and `lapp report`: real trials (MuJoCo, rsl_rl, `lapp eval`) in a process pool and on a Ray
+head on loopback, resume of a killed sweep, aggregation over seeds with known values, the shared cache."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from lapp_cli.spec import load_task
+from lapp_cli.sweep.report import load_summary, markdown
+from lapp_cli.sweep.runner import cost_share, schedule
+from lapp_cli.sweep.spec import load_sweep
+from lapp_cli.sweep.trials import SweepDir, Trial, expand
+
+from .conftest import LAPP, ROOT, SMALL
+
+TINY = [*SMALL, "train.iterations=2", "preference.initial_pairs=8", "preference.dataset_size=12"]
+
+
+def sweep_file(tmp_path: Path, body: str, name: str = "tiny") -> Path:
+    path = tmp_path / f"{name}.toml"
+    path.write_text(textwrap.dedent(body), encoding="utf-8")
+    return path
+
+
+def tiny_sweep(tmp_path: Path, settings: str, seeds: str = "[0]", iterations: int = 2, extra: str = "",
+               parallel: int = 2) -> Path:
+    sets = ", ".join(json.dumps(s) for s in [*TINY, f"train.iterations={iterations}"])
+    return sweep_file(tmp_path, f"""
+        [sweep]
+        tasks = ["plane"]
+        seeds = {seeds}
+        set = [{sets}]
+        threads = 1
+        parallel = {parallel}
+        {extra}
+
+        [settings]
+        {settings}
+
+        [eval]
+        metrics = ["velocity_tracking", "fall_rate"]
+        command = 1.0
+        episodes = 2
+        """)
+
+
+def lapp(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([LAPP, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def test_a_sweep_expands_tasks_by_settings_by_seeds_with_the_sweep_overrides_first(tmp_path: Path) -> None:
+    path = sweep_file(tmp_path, """
+        [sweep]
+        tasks = ["plane", "bounding"]
+        seeds = [0, 1]
+        set = ["train.save_interval=25"]
+        [settings]
+        lapp = []
+        ppo = ["preference.enabled=false"]
+        """)
+    spec = load_sweep(path)
+    trials = expand(spec)
+    assert spec.sweep.name == "tiny"
+    assert [t.id for t in trials] == ["plane-lapp-s0", "plane-lapp-s1", "plane-ppo-s0", "plane-ppo-s1",
+                                      "bounding-lapp-s0", "bounding-lapp-s1", "bounding-ppo-s0", "bounding-ppo-s1"]
+    assert trials[2].overrides == ["train.save_interval=25", "preference.enabled=false"]
+
+
+def test_a_bad_sweep_is_one_line_per_problem_before_any_trial_starts(tmp_path: Path) -> None:
+    path = sweep_file(tmp_path, """
+        [sweep]
+        tasks = ["plane"]
+        colour = "red"
+        [settings]
+        typo = ["preference.betta=2.0"]
+        """)
+    out = lapp("sweep", str(path), "--dir", str(tmp_path / "s"))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert f"{path}: sweep.colour: unknown key" in out.stderr
+    path.write_text(path.read_text().replace('colour = "red"\n', ""))
+    out = lapp("sweep", str(path), "--dir", str(tmp_path / "s"))
+    assert out.returncode == 2 and "settings.typo (plane)" in out.stderr and "preference.betta" in out.stderr
+    assert not (tmp_path / "s").exists()
+
+
+def test_a_tiny_sweep_trains_evaluates_and_reports_with_the_thread_budget(tmp_path: Path) -> None:
+    path = tiny_sweep(tmp_path, 'lapp = []\nppo = ["preference.enabled=false"]')
+    folder = tmp_path / "sweep"
+    out = lapp("sweep", str(path), "--dir", str(folder))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "2 evaluated, 0 failed" in out.stdout
+    sweep = SweepDir(folder)
+    for trial_id, preference in (("plane-lapp-s0", True), ("plane-ppo-s0", False)):
+        trial = sweep.load(trial_id)
+        assert trial.state == "evaluated" and len(trial.sessions) == 1
+        run_spec = load_task(Path(trial.run) / "spec.toml", from_run=True)
+        # the per-trial budget: one MuJoCo thread and one torch thread, whatever the task file says
+        assert run_spec.sim.solver.nthread == 1 and run_spec.train.torch_threads == 1
+        assert run_spec.preference.enabled is preference
+        (row,) = sweep.load_eval(trial_id)
+        assert row["iteration"] == 2 and row["env_steps"] > 0 and 0 < row["minutes"] < 10
+        assert set(row["metrics"]) >= {"velocity_error", "forward_velocity", "fall_rate"}
+    report = json.loads(lapp("report", str(folder), "--json").stdout)
+    assert [(c["setting"], c["checkpoints"][0]["iteration"]) for c in report["cells"]] == [("lapp", 2), ("ppo", 2)]
+    again = lapp("sweep", str(path), "--dir", str(folder))  # nothing left to do: nothing is run again
+    assert again.returncode == 0 and "2 already evaluated" in again.stdout
+    assert len(sweep.load("plane-lapp-s0").sessions) == 1
+
+
+def test_a_killed_sweep_resumes_its_trials_from_their_checkpoints(tmp_path: Path) -> None:
+    path = tiny_sweep(tmp_path, 'ppo = ["preference.enabled=false"]', seeds="[0, 1]", iterations=6, parallel=1)
+    folder = tmp_path / "sweep"
+    proc = subprocess.Popen([LAPP, "sweep", str(path), "--dir", str(folder)], cwd=ROOT, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = folder / "trials" / "plane-ppo-s0" / "runs"
+    deadline = time.time() + 300
+    while not list(first.glob("*/*/checkpoints/000002/meta.json")) and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its trial, mid-run
+    proc.wait()
+    sweep = SweepDir(folder)
+    killed = sweep.load("plane-ppo-s0")
+    assert killed.state == "training"
+    out = lapp("sweep", str(path), "--dir", str(folder))
+    assert out.returncode == 0, out.stdout + out.stderr
+    resumed = sweep.load("plane-ppo-s0")
+    (run,) = first.glob("*/*/spec.toml")  # the same run, continued: no second run folder
+    assert resumed.run == str(run.parent) and len(resumed.sessions) == 2
+    assert [r["iteration"] for r in sweep.load_eval("plane-ppo-s0")] == [2, 4, 6]
+    assert sweep.load("plane-ppo-s1").state == "evaluated"
+
+
+def _synthetic_sweep(tmp_path: Path) -> SweepDir:
+    """Three seeds of two settings with known metric values at iterations 10, 20, 30."""
+    folder = tmp_path / "synthetic"
+    spec_text = textwrap.dedent("""
+        [sweep]
+        tasks = ["plane"]
+        seeds = [0, 1, 2]
+        [settings]
+        fast = []
+        slow = []
+        [eval]
+        metrics = ["velocity_tracking"]
+        [eval.criterion]
+        velocity_error = { max = 0.1 }
+        """)
+    path = tmp_path / "synthetic.toml"
+    path.write_text(spec_text)
+    sweep = SweepDir(folder)
+    trials = sweep.create(spec_text, expand(load_sweep(path)))
+    errors = {"fast": [[0.5, 0.08, 0.05], [0.5, 0.2, 0.09], [0.5, 0.3, 0.2]],
+              "slow": [[0.6, 0.5, 0.4], [0.6, 0.5, 0.09], [0.6, 0.5, 0.3]]}
+    for trial in trials:
+        rows = [{"iteration": 10 * (k + 1), "env_steps": 1000 * (k + 1), "minutes": 2.0 * (k + 1),
+                 "metrics": {"velocity_error": {"mean": e, "std": 0.0}}}
+                for k, e in enumerate(errors[trial.setting][trial.seed])]
+        trial.state = "evaluated"
+        sweep.save(trial)
+        sweep.save_eval(trial.id, rows)
+    return sweep
+
+
+def test_the_report_aggregates_seeds_and_the_time_to_criterion_exactly(tmp_path: Path) -> None:
+    sweep = _synthetic_sweep(tmp_path)
+    summary = load_summary([sweep.path])
+    fast, slow = summary["cells"]
+    last = fast["checkpoints"][-1]["metrics"]["velocity_error"]
+    assert last["n"] == 3 and last["mean"] == pytest.approx((0.05 + 0.09 + 0.2) / 3)
+    assert last["std"] == pytest.approx(0.0776, abs=1e-4)
+    assert [s["reached"] and s["reached"]["iteration"] for s in fast["seeds"]] == [20, 30, None]
+    assert fast["to_criterion"] == {"reached": 2, "of": 3, "minutes_median": 6.0, "env_steps_median": 3000}
+    # one seed of three reached: the median seed did not
+    assert slow["to_criterion"] == {"reached": 1, "of": 3, "minutes_median": None, "env_steps_median": None}
+    table = markdown(summary)
+    assert "| plane | fast | 3 | 30 | 0.113 ± 0.078 | 2/3 | 6.0 | 3,000 |" in table
+    assert "| plane | slow | 3 | 30 | 0.263 ± 0.16 | 1/3 | not reached | not reached |" in table
+    out = lapp("report", str(sweep.path), "--out", str(tmp_path / "report"))
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "report" / "curves.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "report" / "report.json").read_text())["cells"][0]["to_criterion"]["reached"] == 2
+
+
+def test_a_damaged_sweep_folder_is_one_clear_error(tmp_path: Path) -> None:
+    sweep = _synthetic_sweep(tmp_path)
+    (sweep.trial_dir("plane-fast-s1") / "eval.json").write_text('{"checkpoints": [{"iteration": "x"')
+    out = lapp("report", str(sweep.path))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "plane-fast-s1/eval.json" in out.stderr and "damaged or not JSON" in out.stderr
+    out = lapp("report", str(tmp_path))
+    assert out.returncode == 2 and "not a sweep folder" in out.stderr
+
+
+def test_the_sweep_budget_is_shared_so_its_sum_never_exceeds_the_total(tmp_path: Path) -> None:
+    assert cost_share(10.0, committed=4.0, waiting=3) == 2.0
+    assert cost_share(1.0, committed=3.0, waiting=2) == 0.0
+    path = tiny_sweep(tmp_path, "a = []\nb = []", seeds="[0, 1, 2]", extra="max_cost_usd = 6.0")
+    spec = load_sweep(path)
+    sweep = SweepDir(tmp_path / "sweep")
+    trials = sweep.create(path.read_text(), expand(spec))
+    running: dict[int, float] = {}
+    caps: list[float] = []
+
+    def submit(trial: Trial, cap: float | None) -> int:
+        assert cap is not None
+        caps.append(cap)
+        running[len(caps)] = cap
+        assert sum(running.values()) <= 6.0 + 1e-9  # never more promised at once than the sweep has
+        return len(caps)
+
+    def wait(handles: list[int]) -> tuple[int, dict]:
+        handle = handles[0]
+        running.pop(handle)
+        return handle, {"id": str(handle), "state": "evaluated", "error": None}
+
+    results = schedule(spec, sweep, trials, 2, submit, wait, lambda _r: None)
+    assert len(results) == 6 and caps[0] == 1.0 and caps[1] == 1.0  # six trials, two at once
+    assert caps[2] == pytest.approx(5.0 / 4)  # the first finished without spending: its share is shared out
+
+
+def test_two_processes_write_one_label_cache_at_once_without_losing_a_reply(tmp_path: Path) -> None:
+    writer = textwrap.dedent(f"""
+        import sys
+        from lapp_cli.labels.cache import CachedReply, ReplyCache
+        cache = ReplyCache({str(tmp_path / 'cache')!r})
+        for i in range(300):
+            msg = [{{"role": "user", "content": f"{{sys.argv[1]}} prompt {{i}}"}}]
+            cache.put("m", msg, {{0: CachedReply(f"{{sys.argv[1]}}-{{i}}", 10, 2, 0.001)}})
+        cache.close()
+        """)
+    procs = [subprocess.Popen([sys.executable, "-c", writer, name]) for name in ("a", "b")]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    from lapp_cli.labels.cache import ReplyCache
+
+    cache = ReplyCache(tmp_path / "cache")
+    assert len(cache) == 600
+    for name in ("a", "b"):
+        for i in (0, 150, 299):
+            got = cache.get("m", [{"role": "user", "content": f"{name} prompt {i}"}], [0])
+            assert got[0].content == f"{name}-{i}"
+    cache.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_the_same_trials_run_on_a_ray_head_on_loopback(tmp_path: Path) -> None:
+    ray_cli = Path(sys.executable).parent / "ray"
+    assert ray_cli.is_file(), "Ray is a test dependency (pip install -e '.[dev]')"
+    port = _free_port()
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    start = subprocess.run([str(ray_cli), "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
+                            "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+                           capture_output=True, text=True, timeout=180, env=env)
+    assert start.returncode == 0, start.stderr
+    try:
+        path = tiny_sweep(tmp_path, 'ppo = ["preference.enabled=false"]', seeds="[0, 1]")
+        folder = tmp_path / "sweep"
+        out = subprocess.run([LAPP, "sweep", str(path), "--dir", str(folder), "--ray", f"127.0.0.1:{port}"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+        assert out.returncode == 0, out.stdout + out.stderr
+        sweep = SweepDir(folder)
+        for trial_id in ("plane-ppo-s0", "plane-ppo-s1"):
+            trial = sweep.load(trial_id)
+            assert trial.state == "evaluated" and [r["iteration"] for r in sweep.load_eval(trial_id)] == [2]
+            assert load_task(Path(trial.run) / "spec.toml", from_run=True).sim.solver.nthread == 1
+    finally:
+        subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=120, env=env)
+
+
+EXPERIMENTS = sorted((ROOT / "experiments").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
+def test_every_shipped_experiment_is_a_valid_sweep(path: Path) -> None:
+    from lapp_cli.sweep.commands import check_trials
+
+    spec = load_sweep(path)
+    trials = expand(spec)
+    assert len(trials) == len(spec.sweep.tasks) * len(spec.settings) * len(spec.sweep.seeds) >= 6
+    check_trials(spec, trials, path)  # every task and override resolves
