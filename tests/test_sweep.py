@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -261,7 +262,10 @@ def test_the_same_trials_run_on_a_ray_head_on_loopback(tmp_path: Path) -> None:
     ray_cli = Path(sys.executable).parent / "ray"
     assert ray_cli.is_file(), "Ray is a test dependency (pip install -e '.[dev]')"
     port = _free_port()
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    token = tmp_path / "ray_token"  # the head and the sweep's driver share a cluster token (Ray's token auth)
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_TOKEN_PATH": str(token)}
     start = subprocess.run([str(ray_cli), "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
                            capture_output=True, text=True, timeout=180, env=env)

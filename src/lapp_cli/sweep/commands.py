@@ -73,7 +73,8 @@ def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str
     _say(console, f"sweep {spec.sweep.name}: {len(trials)} trials ({done} already evaluated) in {folder}")
 
     def report(result: dict) -> None:
-        extra = f": {result['error'].splitlines()[-1][:200]}" if result.get("error") else ""
+        lines = (result.get("error") or "").strip().splitlines()
+        extra = f": {lines[-1][:200]}" if lines else ""
         _say(console, f"  {result['id']}: {result['state']}{extra}")
 
     from lapp_cli.sweep.runner import run_local, run_ray

@@ -144,7 +144,7 @@ def run_trial(sweep_path: str, trial_id: str, spec_json: str, cost_cap: float | 
             _evaluate(trial, spec, sweep)
             trial.state = "evaluated"
             sweep.save(trial)
-    except (RuntimeError, OSError, ValueError, SpecError) as exc:
+    except (RuntimeError, OSError, ValueError, KeyError, TypeError, SpecError) as exc:
         trial.state, trial.error = "failed", str(exc)[-500:]
         sweep.save(trial)
     return {"id": trial.id, "state": trial.state, "error": trial.error}
