@@ -129,6 +129,8 @@ def test_a_killed_sweep_resumes_its_trials_from_their_checkpoints(tmp_path: Path
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its trial, mid-run
     proc.wait()
+    while _group_alive(proc.pid) and time.time() < deadline:  # the trial's own process dies a moment later
+        time.sleep(0.1)
     sweep = SweepDir(folder)
     killed = sweep.load("plane-ppo-s0")
     assert killed.state == "training"
@@ -139,6 +141,18 @@ def test_a_killed_sweep_resumes_its_trials_from_their_checkpoints(tmp_path: Path
     assert resumed.run == str(run.parent) and len(resumed.sessions) == 2
     assert [r["iteration"] for r in sweep.load_eval("plane-ppo-s0")] == [2, 4, 6]
     assert sweep.load("plane-ppo-s1").state == "evaluated"
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether a process of group ``pgid`` still runs (zombies, dead but not reaped, do not count)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rpartition(")")[2].split()
+        except OSError:
+            continue
+        if len(fields) > 2 and fields[2] == str(pgid) and fields[0] != "Z":
+            return True
+    return False
 
 
 def _synthetic_sweep(tmp_path: Path) -> SweepDir:

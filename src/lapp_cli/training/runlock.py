@@ -46,7 +46,16 @@ def _alive_here(raw: bytes) -> bool:
         return False
     except (PermissionError, OverflowError):
         return True
-    return True
+    return not _zombie(holder[0])
+
+
+def _zombie(pid: int) -> bool:
+    """A killed writer nobody has reaped yet (a container without an init) still answers kill(pid, 0)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text(encoding="ascii", errors="replace")
+    except OSError:
+        return False
+    return stat.rpartition(")")[2].split()[:1] == ["Z"]
 
 
 class RunLock:
