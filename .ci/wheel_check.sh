@@ -79,7 +79,7 @@ print(f"{len(tasks)} shipped tasks in {shipped_dir() / 'tasks'}")
 EOF
 
 step "lapp tasks list"
-"$lapp" tasks list | tee "$work/tasks.txt"
+COLUMNS=400 "$lapp" tasks list | tee "$work/tasks.txt"  # wide: a long task name must not truncate the path column
 grep -q "plane" "$work/tasks.txt" || fail "lapp tasks list does not list plane"
 grep -qE "plane .*lapp_cli/data/tasks" "$work/tasks.txt" || fail "plane is not the shipped task file"
 
