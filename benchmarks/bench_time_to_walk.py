@@ -16,7 +16,6 @@ A long benchmark (tens of minutes), not in CI.  Ends with one JSON line.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import math
 import operator
@@ -26,6 +25,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from lapp_cli.sweep.runner import checkpoint_points
 
 ROOT = Path(__file__).resolve().parents[1]
 LAPP = str(Path(sys.executable).parent / "lapp")
@@ -66,24 +67,12 @@ def meets(metrics: dict[str, float]) -> bool:
     return all(op(metrics[name], bound) for name, (op, bound) in CRITERION.items())
 
 
-def checkpoints(run: Path) -> list[tuple[int, float, int]]:
-    """(iteration, saved at (epoch s), env steps) of every complete checkpoint, in order."""
-    out = []
-    for folder in sorted((run / "checkpoints").iterdir()):
-        meta = folder / "meta.json"
-        if folder.name.isdigit() and meta.is_file():
-            m = json.loads(meta.read_text())
-            saved = dt.datetime.fromisoformat(m["saved_at"]).timestamp()
-            out.append((int(m["iteration"]), saved, int(m["env_steps"])))
-    return out
-
-
 def one_run(task: str, mode: str, seed: int, args: argparse.Namespace, root: Path) -> dict[str, float | None]:
     run, start = train(task, mode, seed, args, root)
     reached: dict[str, float | None] = {"minutes": None, "env_steps": None, "iteration": None}
     last: dict[str, float] = {}
-    saved_checkpoints = checkpoints(run)
-    for iteration, saved, steps in saved_checkpoints:
+    saved_checkpoints = checkpoint_points(run)  # lapp's own reader of a run's checkpoint metadata
+    for iteration, saved, steps, _ in saved_checkpoints:
         if iteration < args.eval_from and iteration != saved_checkpoints[-1][0]:
             continue
         last = evaluate(run, iteration, args.episodes)

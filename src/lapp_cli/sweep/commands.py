@@ -100,18 +100,15 @@ def run_report(folders: list[Path], console: Console, json_out: bool = False, ou
         raise SpecError(None, "SWEEP", "give one or more sweep folders")
     names = [m.strip() for m in metric.split(",") if m.strip()] if metric else None
     summary = load_summary(folders, names)
-    if json_out:
-        console.file.write(json.dumps(summary) + "\n")
-        console.file.flush()
-    else:
-        console.file.write(markdown(summary))
-        console.file.flush()
+    table = markdown(summary)
+    console.file.write(json.dumps(summary) + "\n" if json_out else table)
+    console.file.flush()
     if out is not None:
         from lapp_cli.io import atomic_write_text, check_writable
 
         check_writable(out, "--out", directory=True)
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "report.md", markdown(summary))
+        atomic_write_text(out / "report.md", table)
         atomic_write_text(out / "report.json", json.dumps(summary, indent=1))
         shown = names or sorted({m for c in summary["cells"] for p in c["checkpoints"] for m in p["metrics"]})[:4]
         curves(summary, out / "curves.png", shown)

@@ -172,6 +172,16 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
 
     from lapp_cli.evaluation.plots import _figure, read_scalars
 
+    read: dict[str, dict] = {}
+
+    def scalars_of(run: str | None) -> dict:  # each run's event files read once, not once per panel
+        if run is None:
+            return {}
+        if run not in read:
+            events = Path(run) / "events"
+            read[run] = read_scalars(events) if events.is_dir() else {}
+        return read[run]
+
     panels: list[tuple[str, str]] = [(title, tag) for title, tag in CURVE_TAGS] + [(m, "") for m in metrics]
     fig = _figure((6.0 * min(3, len(panels)), 4.2 * math.ceil(len(panels) / 3)))
     axes = fig.subplots(math.ceil(len(panels) / 3), min(3, len(panels)), squeeze=False).ravel()
@@ -182,14 +192,8 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
         for c in summary["cells"]:
             label = f"{c['task']} / {c['setting']}"
             if tag:  # from each seed's TensorBoard events, on the iterations every seed logged
-                series = []
-                for s in c["seeds"]:
-                    events = Path(s["run"]) / "events" if s["run"] else None
-                    if events is not None and events.is_dir():
-                        scalars = read_scalars(events)
-                        if tag in scalars:
-                            series.append(dict(zip(scalars[tag][0].tolist(), scalars[tag][1].tolist(),
-                                                   strict=True)))
+                series = [dict(zip(sc[tag][0].tolist(), sc[tag][1].tolist(), strict=True))
+                          for s in c["seeds"] if tag in (sc := scalars_of(s["run"]))]
                 if not series:
                     continue
                 steps = sorted(set.intersection(*(set(s) for s in series)))

@@ -66,27 +66,29 @@ def _newest_run(run_root: Path) -> str | None:
     return str(runs[-1].parent) if runs else None
 
 
-def _checkpoints(run: Path) -> list[tuple[int, float, int, float | None]]:
+def checkpoint_points(run: Path) -> list[tuple[int, float, int, float | None]]:
     """(iteration, saved at (epoch s), env steps, cost USD) of the run's complete checkpoints, in order."""
-    from lapp_cli.training.rundir import RunDir
+    from lapp_cli.training.rundir import RunDir, read_meta
 
-    rundir, out = RunDir(run), []
-    for folder in rundir.checkpoint_folders():
-        if rundir.incomplete_reason(folder) is None:
-            meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
-            saved = datetime.fromisoformat(str(meta.get("saved_at"))).timestamp()
-            cost = meta.get("cost_usd")
-            out.append((int(meta["iteration"]), saved, int(meta.get("env_steps", 0)),
-                        float(cost) if isinstance(cost, (int, float)) else None))
-    return out
+    rundir = RunDir(run)
+    return [_point(read_meta(folder)) for folder in rundir.checkpoint_folders()
+            if rundir.incomplete_reason(folder) is None]
+
+
+def _point(meta: dict[str, Any]) -> tuple[int, float, int, float | None]:
+    cost = meta.get("cost_usd")
+    return (int(meta["iteration"]), datetime.fromisoformat(str(meta.get("saved_at"))).timestamp(),
+            int(meta.get("env_steps", 0)), float(cost) if isinstance(cost, (int, float)) else None)
 
 
 def spent(trial: Trial) -> float:
-    """USD the trial's run has paid for labels so far (its newest checkpoint's count)."""
+    """USD the trial's run has paid for labels so far (its newest complete checkpoint's count)."""
+    from lapp_cli.training.rundir import RunDir, read_meta
+
     if trial.run is None or not Path(trial.run).is_dir():
         return 0.0
-    points = _checkpoints(Path(trial.run))
-    return (points[-1][3] or 0.0) if points else 0.0
+    newest = RunDir(trial.run).latest_checkpoint()
+    return (_point(read_meta(newest))[3] or 0.0) if newest is not None else 0.0
 
 
 def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
@@ -96,7 +98,7 @@ def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
         return
     rows = sweep.load_eval(trial.id)
     done = {r["iteration"] for r in rows}
-    points = _checkpoints(Path(trial.run))
+    points = checkpoint_points(Path(trial.run))
     wanted = (points if ev.checkpoints == "all" else points[-1:] if ev.checkpoints == "latest"
               else [p for p in points if p[0] in set(ev.checkpoints)])
     for iteration, saved, env_steps, _ in wanted:
