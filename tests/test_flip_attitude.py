@@ -34,6 +34,7 @@ TILT = 0.3  # rad: roll of the lateral axis kept through the tilted flip
 SPIN = ("pitch_rate", "flip_progress", "gravity_rotation")
 ATTITUDE = ("ang_vel_x", "ang_vel_z", "flip_roll_sq", "flip_yaw_sq", "gravity_y")
 ROTATION_BLIND = ("lin_vel_z_world_sq", "torques", "dof_acc", "base_ground_contact", "height_max")
+LANDING = ("flip_landed",)  # pays standing after the turn: 0 in the air
 # what tasks/backflip.toml had before: Euler roll and yaw, world-frame rates, the Euler pitch's progress
 EULER_REWARD = {"roll_rate_sq": -0.05, "yaw_rate_sq": -0.2, "roll_sq": -0.2, "yaw_sq": -1.0, "pitch_rate": 1.0,
                 "pitch_progress": 20.0, "gravity_rotation": 1.0}
@@ -58,6 +59,7 @@ MOTIONS = {
     "yawed_flip": (quat((0, 0, 1), [HEADING]), (0, 1, 0), -RATE),
     "sideways_roll": (quat((0, 0, 1), [0.0]), (1, 0, 0), RATE),
     "tilted_flip": (quat((1, 0, 0), [TILT]), (0, 1, 0), -RATE),
+    "tumble": (quat((0, 0, 1), [0.0]), (0, 1, 0), -2 * RATE),  # two turns in the time of one
 }
 
 
@@ -123,7 +125,7 @@ def quarters(steps: int, dt: float) -> np.ndarray:
 
 
 def test_the_backflip_task_is_made_of_the_terms_sorted_here() -> None:
-    assert set(backflip_table()) == set(SPIN + ATTITUDE + ROTATION_BLIND)
+    assert set(backflip_table()) == set(SPIN + ATTITUDE + ROTATION_BLIND + LANDING)
 
 
 def test_spin_terms_pay_and_attitude_terms_cost_nothing_in_every_quarter_of_a_clean_flip(flips) -> None:
@@ -136,7 +138,10 @@ def test_spin_terms_pay_and_attitude_terms_cost_nothing_in_every_quarter_of_a_cl
                 assert terms[name][quarter == q].sum() > 0.5, (motion, name, q)
         for name in ("pitch_rate", "flip_progress"):  # these two pay on every single step
             assert terms[name].min() > 0.9, (motion, name)
-        np.testing.assert_allclose(terms["flip_progress"], 20.0 * RATE * dt, rtol=1e-4)
+        # every step pays its turn, the last only up to the full turn (45 steps turn 361 deg)
+        np.testing.assert_allclose(terms["flip_progress"][:-1], 20.0 * RATE * dt, rtol=1e-4)
+        assert terms["flip_progress"].sum() == pytest.approx(20.0 * 2 * math.pi, rel=1e-4)
+        assert np.abs(terms["flip_landed"]).max() == 0.0  # in the air
         for name in ATTITUDE:
             if motion == "yawed_flip" and name == "flip_yaw_sq":
                 continue  # the heading itself costs, and the same before and through the flip (below)
@@ -206,3 +211,34 @@ def test_the_euler_terms_the_task_used_before_fight_the_same_flip(flips) -> None
     assert old["pitch_progress"][quarter == 0].sum() == 0.0 and old["pitch_progress"][quarter == 3].sum() == 0.0
     yawed = rewards(per_motion["yawed_flip"], {"roll_rate_sq": RewardTermSpec(weight=-0.05)}, dt)
     np.testing.assert_allclose(yawed["roll_rate_sq"], -0.05 * RATE**2, rtol=1e-5)  # the flip is a world x turn
+
+
+def episode(steps: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.stack([s[k] for s in steps]) for k in steps[0]}
+
+
+def test_turning_on_past_one_full_turn_earns_nothing_more(flips) -> None:
+    per_motion, dt = flips
+    terms = rewards(per_motion["tumble"], backflip_table(), dt)
+    progress = terms["flip_progress"]
+    assert progress.sum() == pytest.approx(20.0 * 2 * math.pi, rel=1e-4)  # one turn's pay for two turns
+    assert np.all(progress[FULL_TURN_STEPS // 2 + 1:] == 0.0)
+    tumble = episode(per_motion["tumble"])
+    assert episode_metric("backflip_rotation", tumble, dt) == pytest.approx(2 * 361.0, abs=0.5)
+    assert episode_metric("backflip_rotation", tumble, dt, {"max_deg": 360.0}) == pytest.approx(360.0, abs=1e-6)
+    # the teacher's criterion is the capped one: a tumble is not scored as a better flip
+    criteria = {c.name: c for c in load_task(TASKS / "backflip.toml").teacher.criteria}
+    assert criteria["backflip_rotation"].params == {"max_deg": 360.0}
+
+
+def test_standing_on_the_feet_after_the_turn_is_a_landing_and_before_it_is_not(flips) -> None:
+    per_motion, dt = flips
+    table = {"flip_landed": backflip_table()["flip_landed"]}
+    steps = [{**s, "feet_contacts": np.ones_like(s["feet_contacts"])} for s in per_motion["flip"]]
+    landed = rewards(steps, table, dt)["flip_landed"]
+    turned = np.degrees(RATE * dt * np.arange(1, FULL_TURN_STEPS + 1))
+    np.testing.assert_array_equal(landed, (turned >= 330.0).astype(float))  # upright again and turned
+    lifted = [{**s, "feet_contacts": np.zeros_like(s["feet_contacts"])} for s in steps]
+    assert rewards(lifted, table, dt)["flip_landed"].sum() == 0.0  # upright after the turn, but in the air
+    share = episode_metric("flip_landed", episode(steps), dt)
+    assert share == pytest.approx(float((turned >= 330.0).sum()) / (FULL_TURN_STEPS + 1), abs=1e-9)

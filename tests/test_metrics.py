@@ -140,9 +140,23 @@ def test_backflip_rotation_is_the_largest_drop_of_the_unwrapped_pitch_below_its_
     pitch = batch(*(p[:, None] for p in (turns, -turns, half_back, turns + 1.0)))
     got = metric("backflip_rotation", base_pitch_unwrapped=pitch)
     np.testing.assert_allclose(got, [450.0, 0.0, -np.degrees(turns[99]), 450.0], atol=1e-3)
+    # capped at one turn back from upright (0): the start's +1 rad counts, the second turn does not
+    capped = metric("backflip_rotation", base_pitch_unwrapped=pitch, max_deg=360.0)
+    np.testing.assert_allclose(capped, [360.0, 0.0, -np.degrees(turns[99]), 360.0 + np.degrees(1.0)], atol=1e-3)
     # the plots' pitch from gravity: Euler pitch folds back at 90 deg; this one keeps counting (rolls and
     # flips through an upright lateral axis are tests/test_flip_attitude.py's, on the backend's fill)
     np.testing.assert_allclose(unwrapped_pitch(gravity_in_body(turns)), turns, atol=1e-6)
+
+
+@covers("flip_landed")
+def test_a_landing_is_standing_upright_on_three_feet_after_a_full_backward_turn():
+    up, down = [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]
+    turned, early = -np.radians(340.0), -np.radians(300.0)
+    pitch = batch([[turned]] * 4, [[early]] * 4, [[turned]] * 4, [[turned]] * 4)
+    gravity = batch([up] * 4, [up] * 4, [down] * 4, [up] * 4)
+    feet = batch([[1, 1, 1, 0]] * 4, [[1, 1, 1, 1]] * 4, [[1, 1, 1, 1]] * 4, [[1, 1, 0, 0]] * 2 + [[1, 1, 1, 1]] * 2)
+    got = metric("flip_landed", base_pitch_unwrapped=pitch, projected_gravity=gravity, feet_contacts=feet)
+    np.testing.assert_allclose(got, [1.0, 0.0, 0.0, 0.5])  # landed; not turned far; on its back; half on 2 feet
 
 
 @covers("base_contact_rate", "collision_rate")

@@ -121,6 +121,12 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
         reward = old["rest"]["reward"]  # on purpose since (issue 15): the same weights on terms a flip can't trip
         for was, now in FLIP_SAFE_TERMS.items():
             reward[now] = reward.pop(was)
+        # on purpose since (issue 15): rotation paid up to one turn, and the landing after it
+        reward["flip_landed"] = {"weight": 1.0}
+        view["predictor"] = [v for v in view["predictor"] if v != "base_pitch_unwrapped"]
+        view["features"] = [f for f in view["features"] if f[0] != "base_pitch_unwrapped"]
+        view["criteria"] = [[c[0], c[1], {}, *c[3:]] if c[0] == "backflip_rotation" else c
+                            for c in view["criteria"] if c[0] != "flip_landed"]
     assert view == old
 
 

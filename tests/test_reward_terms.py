@@ -126,7 +126,12 @@ FORMULAS = {
     "pitch_rate": ({}, expected_pitch_rate),
     "pitch_progress": ({}, lambda s: relu(wrap(s["base_rpy"][:, 1].astype(np.float64)
                                                - s["last_base_rpy"][:, 1]))),
-    "flip_progress": ({}, lambda s: relu(s["last_base_pitch_unwrapped"][:, 0] - s["base_pitch_unwrapped"][:, 0])),
+    "flip_progress": ({"max_turn": 0.5},  # a floor inside the samples' spread, so the cap is exercised
+                      lambda s: relu(np.maximum(s["last_base_pitch_unwrapped"][:, 0], -0.5)
+                                     - np.maximum(s["base_pitch_unwrapped"][:, 0], -0.5))),
+    "flip_landed": ({"turn": 1.0, "margin": 0.2, "threshold": 0.0, "min_feet": 2},
+                    lambda s: ((s["base_pitch_unwrapped"][:, 0] <= -0.8) & (s["projected_gravity"][:, 2] < 0.0)
+                               & (s["feet_contacts"].sum(1) >= 2))),
     "gravity_rotation": ({}, expected_gravity_rotation),
 }
 

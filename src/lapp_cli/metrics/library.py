@@ -7,6 +7,7 @@ the one definition each metric has (the scripted teacher and ``lapp eval`` both 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -170,14 +171,28 @@ def unwrapped_pitch(projected_gravity: np.ndarray) -> np.ndarray:
     return np.unwrap(np.arctan2(g[..., 0], -g[..., 2]), axis=-1)
 
 
-@METRICS.register(requires=("base_pitch_unwrapped",))
-def backflip_rotation(seg: Segment, dt: float) -> np.ndarray:
+@METRICS.register(requires=("base_pitch_unwrapped",), max_deg=math.inf)
+def backflip_rotation(seg: Segment, dt: float, max_deg: float) -> np.ndarray:
     """Largest backward (nose-up) rotation about the body's lateral (y) axis from the first step, degrees;
     >= 0.  Positive pitch is nose down, so backward rotation is the drop of ``base_pitch_unwrapped`` (which
-    counts full turns and ignores rolls and yaws) below its start: a sideways roll scores ~0.
+    counts full turns and ignores rolls and yaws) below its start: a sideways roll scores ~0.  With
+    ``max_deg`` only the turn down to that many degrees back from upright counts (360: one flip, not a tumble).
     """
     pitch = _component(seg, "base_pitch_unwrapped", 0)
+    pitch = np.maximum(pitch, -np.radians(max_deg))
     return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
+
+
+@METRICS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"),
+                  turn_deg=360.0, margin_deg=30.0, threshold=0.8, min_feet=3)
+def flip_landed(seg: Segment, dt: float, turn_deg: float, margin_deg: float, threshold: float,
+                min_feet: int) -> np.ndarray:
+    """Share of steps standing after a backward flip: turned at least ``turn_deg - margin_deg`` back from
+    upright, upright again (projected gravity z < -threshold) and at least ``min_feet`` feet down."""
+    turned = _component(seg, "base_pitch_unwrapped", 0) <= -np.radians(turn_deg - margin_deg)
+    upright = _component(seg, "projected_gravity", 2) < -threshold
+    standing = _contacts(seg).sum(axis=-1) >= min_feet
+    return (turned & upright & standing).mean(axis=1)
 
 
 # --- contacts of the body -------------------------------------------------------------------------

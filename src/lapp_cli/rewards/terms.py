@@ -271,12 +271,26 @@ def pitch_progress(state: State) -> Tensor:
     return delta.clamp(min=0.0)
 
 
-@REWARD_TERMS.register(requires=("base_pitch_unwrapped", "last_base_pitch_unwrapped"))
-def flip_progress(state: State) -> Tensor:
+@REWARD_TERMS.register(requires=("base_pitch_unwrapped", "last_base_pitch_unwrapped"), max_turn=2 * math.pi)
+def flip_progress(state: State, max_turn: float) -> Tensor:
     """Backward (nose-up) turn about the body's lateral axis since the last policy step, rad, 0 when turning
     forward: the drop of ``base_pitch_unwrapped``, which counts on through full turns and ignores rolls and
-    yaws, so it pays in every quarter of a backward flip (use a positive weight)."""
-    return (state["last_base_pitch_unwrapped"][:, 0] - state["base_pitch_unwrapped"][:, 0]).clamp(min=0.0)
+    yaws, so it pays in every quarter of a backward flip (use a positive weight).  Only the turn down to
+    ``-max_turn`` from upright counts: one flip pays, tumbling on through more turns does not."""
+    floor = -max_turn
+    last = state["last_base_pitch_unwrapped"][:, 0].clamp(min=floor)
+    return (last - state["base_pitch_unwrapped"][:, 0].clamp(min=floor)).clamp(min=0.0)
+
+
+@REWARD_TERMS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"),
+                       turn=2 * math.pi, margin=math.radians(30.0), threshold=0.8, min_feet=3)
+def flip_landed(state: State, turn: float, margin: float, threshold: float, min_feet: int) -> Tensor:
+    """1 per step standing after a backward flip: turned at least ``turn - margin`` rad back from upright,
+    upright again (projected gravity z < -threshold) and at least ``min_feet`` feet on the ground."""
+    turned = state["base_pitch_unwrapped"][:, 0] <= -(turn - margin)
+    upright = state["projected_gravity"][:, 2] < -threshold
+    standing = _contacts(state).sum(dim=1) >= min_feet
+    return (turned & upright & standing).float()
 
 
 @REWARD_TERMS.register(requires=("projected_gravity", "last_projected_gravity"),
