@@ -6,6 +6,13 @@
    OpenAI-compatible server answering each request after 0.5 s. Goal: <= 5 s. Also shown: one call per
    sample instead of n (300 requests), and the cached rerun.
 
+3. The bill of a 5000-iteration plane run with gpt-4o-mini (litellm's offline price map, 15 samples in one
+   call with n) under several schedules and cost levers: the paper's schedule, `tasks/plane.toml`'s, more
+   pairs per prompt, a third of the pairs (what active selection has to make up for), a decaying query
+   schedule, and a provider prompt cache on the system message (billed at the cached-input price from 1024
+   prompt tokens). Goal (issue 17): a setting at or under $0.30. What each setting does to behaviour is
+   measured by training, not here.
+
 The segments are synthetic walking clips (a trot, smooth velocities with noise), built the same way for
 both serialisations.
 """
@@ -22,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from lapp_cli.labels import make_labeller
+from lapp_cli.labels.commands import estimate_bill
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import PromptBuilder, Style, count_tokens
@@ -79,6 +87,37 @@ def timed_label(spec: TaskSpec, pairs: PairSet, **llm: Any) -> tuple[float, int,
     return elapsed, batch.counts.requests, batch.counts.cache_hits
 
 
+BILL_ITERATIONS = 5000
+# (name, overrides of tasks/plane.toml): each a schedule or a cost lever, one change at a time
+BILLS = [
+    ("paper's schedule (500 initial, 1 pair per iteration)", ["task.profile='paper'"]),
+    ("tasks/plane.toml (300 initial, 10 pairs per iteration)", []),
+    ("  10 pairs per prompt", ["prompt.pairs_per_prompt=10"]),
+    ("  20 pairs per prompt", ["prompt.pairs_per_prompt=20"]),
+    ("  a third of the pairs (3 per iteration, chosen from 4x)",
+     ["preference.pairs_per_iteration=3", "preference.queries.rule='disagreement'", "preference.queries.candidates=4"]),
+    ("  decaying x0.9 per round to 1 per iteration", ["preference.queries.decay=0.9"]),
+    ("  a third, decaying x0.9, 10 pairs per prompt",
+     ["preference.pairs_per_iteration=3", "preference.queries.rule='disagreement'",
+      "preference.queries.candidates=4", "preference.queries.decay=0.9", "prompt.pairs_per_prompt=10"]),
+    ("  a third, decaying x0.8 to none (no questions after 180 it)",
+     ["preference.pairs_per_iteration=3", "preference.queries.rule='disagreement'",
+      "preference.queries.candidates=4", "preference.queries.decay=0.8",
+      "preference.queries.min_pairs_per_iteration=0", "prompt.pairs_per_prompt=10"]),
+]
+
+
+def bills(pairs: PairSet) -> list[dict[str, Any]]:
+    rows = []
+    for name, overrides in BILLS:
+        spec = load_task(ROOT / "tasks" / "plane.toml", [*overrides, f"train.iterations={BILL_ITERATIONS}"])
+        bill = estimate_bill(spec, pairs)
+        rows.append({"name": name, **{k: bill[k] for k in ("run_pairs", "run_prompts", "tokens_per_prompt",
+                                                              "system_tokens", "tokens_per_pair", "run_cost_expected",
+                                                              "run_cost_cached_prefix", "prefix_cacheable")}})
+    return rows
+
+
 def main() -> None:
     spec = load_task(ROOT / "tasks" / "plane.toml")
     pairs = walking_pairs(spec, PAIRS)
@@ -107,12 +146,28 @@ def main() -> None:
         print(f"{name:<58}{value:>12}")
     print(f"goal compact <= 0.5 x verbose -> {'met' if ratio <= 0.5 else 'NOT met'}; "
           f"goal {PAIRS} pairs in <= 5 s at {LATENCY} s per response -> {'met' if with_n <= 5 else 'NOT met'}")
+    rows = bills(pairs)
+    print(f"\nbill of a {BILL_ITERATIONS}-iteration plane run, gpt-4o-mini, 15 samples per prompt (one call with n)")
+    print(f"{'schedule or lever':<58}{'pairs':>8}{'prompts':>9}{'tok/prompt':>11}{'system':>8}{'$':>8}"
+          f"{'$ cached':>10}")
+    for r in rows:
+        cached = f"{r['run_cost_cached_prefix']:.2f}" + ("" if r["prefix_cacheable"] else "*")
+        print(f"{r['name']:<58}{r['run_pairs']:>8}{r['run_prompts']:>9}{r['tokens_per_prompt']:>11}"
+              f"{r['system_tokens']:>8}{r['run_cost_expected']:>8.2f}{cached:>10}")
+    print("* no saving: the system message is under the 1024 tokens a provider cache needs")
+    best = min(min(r["run_cost_expected"], r["run_cost_cached_prefix"]) for r in rows)
+    print(f"goal a setting <= $0.30 per {BILL_ITERATIONS} iterations -> {'met' if best <= 0.30 else 'NOT met'} "
+          f"(cheapest ${best:.2f}; its behaviour is measured by training runs, README 'Labelling budget')")
     print(json.dumps({"benchmark": "labelling", "metrics": {
         "tokens_per_pair_compact": round(compact, 1), "tokens_per_pair_verbose": round(verbose, 1),
         "compact_over_verbose": round(ratio, 3), "label_100_pairs_s": round(with_n, 3),
         "label_100_pairs_requests": n_requests, "cached_rerun_s": round(rerun, 3),
         "label_100_pairs_one_call_per_sample_s": round(repeated, 3),
-        "goal_compact_le_half": ratio <= 0.5, "goal_label_le_5_s": with_n <= 5.0}}))
+        "goal_compact_le_half": ratio <= 0.5, "goal_label_le_5_s": with_n <= 5.0,
+        **{f"bill_{i}_usd": round(r["run_cost_expected"], 4) for i, r in enumerate(rows)},
+        **{f"bill_{i}_cached_usd": round(r["run_cost_cached_prefix"], 4) for i, r in enumerate(rows)},
+        **{f"bill_{i}_pairs": r["run_pairs"] for i, r in enumerate(rows)},
+        "bill_cheapest_usd": round(best, 4), "goal_bill_le_030": best <= 0.30}}))
 
 
 if __name__ == "__main__":

@@ -79,6 +79,24 @@ def test_happy_path_with_n_samples_per_call(spec: TaskSpec, server: LoopbackServ
     assert out.meta["labels"]["labeller"] == "openai/test-model"
 
 
+def test_a_cached_prompt_prefix_is_billed_at_the_price_maps_cached_input_price(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from lapp_cli.prompts import import_litellm
+
+    info = import_litellm().get_model_info("gpt-4o-mini")
+    inp, cached, out = (info["input_cost_per_token"], info["cache_read_input_token_cost"],
+                        info["output_cost_per_token"])
+    assert cached < inp
+    monkeypatch.setenv(KEY_ENV, KEY)
+    with LoopbackServer(usage_cached_tokens=600) as server:
+        s = load_task(TASKS / "plane.toml")
+        s.llm = s.llm.model_copy(update={"labeller": "openai/gpt-4o-mini", "api_base": server.url,
+                                         "api_key_env": KEY_ENV, "cache": str(tmp_path / "cache")})
+        batch = make_labeller(s).label(random_pairs(5))
+    assert len(server.requests) == 1
+    assert batch.cost_usd == pytest.approx((1000 - 600) * inp + 600 * cached + 15 * 15 * out)
+
+
 def test_one_call_per_sample_without_n(spec: TaskSpec, server: LoopbackServer) -> None:
     spec.llm = spec.llm.model_copy(update={"use_n": False, "samples": 3})
     batch = make_labeller(spec).label(random_pairs(5))

@@ -68,10 +68,70 @@ def rollout_pairs(spec: TaskSpec, num_pairs: int, seed: int | None = None) -> Pa
 
 
 def labelling_schedule(spec: TaskSpec) -> int:
-    """Pairs a whole run labels: the initial set plus M*K pairs every M = relabel_interval iterations."""
-    pref = spec.preference
+    """Pairs a whole run labels: the initial set plus M*K pairs every M = relabel_interval iterations, K
+    decaying round by round under ``preference.queries`` (at most that many when it may stop asking)."""
+    from lapp_cli.predictor.queries import planned_pairs
+
+    return planned_pairs(spec.preference, spec.train.iterations)
+
+
+def schedule_text(spec: TaskSpec, run_pairs: int, run_prompts: int) -> str:
+    """The dry run's line on the run's questions: how many, chosen how."""
+    pref, q = spec.preference, spec.preference.queries
     rounds = spec.train.iterations // pref.relabel_interval
-    return pref.initial_pairs + rounds * pref.relabel_interval * pref.pairs_per_iteration
+    per_round = (f"{rounds} rounds x {pref.relabel_interval * pref.pairs_per_iteration}" if q.decay == 1.0 else
+                 f"{rounds} rounds from {pref.relabel_interval * pref.pairs_per_iteration}, x{q.decay:g} a round "
+                 f"(floor {pref.relabel_interval * q.min_pairs_per_iteration})")
+    chosen = ("at random" if q.rule == "uniform" else
+              f"by {q.rule} among {q.candidates}x candidates" + (f", {q.uniform_share:.0%} at random"
+                                                                 if q.uniform_share else ""))
+    stop = (f"; at most: asking stops after {q.stop_after_stable} stable rounds" if q.stop_after_stable else "")
+    return (f"{run_pairs} pairs = {pref.initial_pairs} initial + {per_round}, {chosen}{stop}; "
+            f"{run_prompts} prompts")
+
+
+def estimate_bill(spec: TaskSpec, pairs: PairSet) -> dict[str, Any]:
+    """Token counts and prices of the prompts ``pairs`` make (the first ``pairs_per_prompt`` of them), and the
+    bill of a whole run of ``spec`` under its schedule; no network.  For a scripted labeller the counts and
+    prices are the paper's model's (``REFERENCE_MODEL``)."""
+    from lapp_cli.labels.cost import MIN_CACHED_PREFIX, Pricing
+    from lapp_cli.labels.llm import supports_n
+
+    k = spec.prompt.pairs_per_prompt
+    if len(pairs) == 0:
+        raise ValueError("no pairs to render (the segment file is empty)")
+    first = pairs.subset(np.arange(min(k, len(pairs))))
+    prompt = PromptBuilder(spec).prompts(first)[0]
+    llm = is_llm(spec.llm.labeller)
+    model = spec.llm.labeller if llm else REFERENCE_MODEL
+    tokens = count_tokens(model, prompt.messages)
+    system_tokens = count_tokens(model, prompt.messages[:1])
+    other_style = "verbose" if spec.prompt.serialization == "compact" else "compact"
+    other_tokens = count_tokens(model, PromptBuilder(spec, style=other_style).prompts(first)[0].messages)
+    reply_tokens = count_tokens(model, [{"role": "assistant", "content": reply_example(k)}])
+    samples, max_tokens = spec.llm.samples, spec.llm.max_tokens
+    use_n = supports_n(model) if spec.llm.use_n is None else spec.llm.use_n
+    pricing = Pricing(model, spec.llm)
+    calls = 1 if use_n else samples
+    expected = pricing.cost(calls * tokens, samples * reply_tokens)
+    worst = pricing.estimate(tokens, samples, max_tokens, use_n)
+    run_pairs = labelling_schedule(spec)
+    run_prompts = math.ceil(run_pairs / k)
+    # every prompt repeats the system message: a provider's prompt cache bills it at the cached-input price
+    # after the first call, but only for a prefix of MIN_CACHED_PREFIX tokens or more
+    cached_one = (pricing.cost(calls * tokens, samples * reply_tokens, cached_tokens=calls * system_tokens)
+                  if pricing.cached_input is not None and system_tokens >= MIN_CACHED_PREFIX else expected)
+    return {"model": model, "note": "" if llm else f" (labeller is {spec.llm.labeller!r}; counted as "
+                                                  f"{REFERENCE_MODEL}, the paper's model)",
+            "prompt": prompt, "pairs_shown": len(first), "tokens_per_prompt": tokens, "system_tokens": system_tokens,
+            "tokens_per_pair": (tokens - system_tokens) / len(first), "other_style": other_style,
+            "other_style_tokens": other_tokens, "reply_tokens": reply_tokens, "samples": samples, "use_n": use_n,
+            "max_tokens": max_tokens, "prices": pricing.source, "cached_input_price": pricing.cached_input,
+            "prefix_cacheable": system_tokens >= MIN_CACHED_PREFIX, "prompt_cost_expected": expected,
+            "prompt_cost_max": worst, "run_pairs": run_pairs, "run_prompts": run_prompts,
+            "run_cost_expected": None if expected is None else expected * run_prompts,
+            "run_cost_max": None if worst is None else worst * run_prompts,
+            "run_cost_cached_prefix": None if cached_one is None else cached_one * run_prompts}
 
 
 def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console: Console) -> dict[str, Any]:
@@ -82,57 +142,35 @@ def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console:
     from rich.table import Table
     from rich.text import Text
 
-    from lapp_cli.labels.cost import Pricing
-    from lapp_cli.labels.llm import supports_n
+    from lapp_cli.labels.cost import MIN_CACHED_PREFIX
 
-    k = spec.prompt.pairs_per_prompt
-    pairs = PairSet.load(segments_path) if segments_path else rollout_pairs(spec, k)
-    if len(pairs) == 0:
-        raise ValueError("no pairs to render (the segment file is empty)")
-    first = pairs.subset(np.arange(min(k, len(pairs))))
-    prompt = PromptBuilder(spec).prompts(first)[0]
+    pairs = PairSet.load(segments_path) if segments_path else rollout_pairs(spec, spec.prompt.pairs_per_prompt)
+    bill = estimate_bill(spec, pairs)
+    prompt = bill.pop("prompt")
     console.print(Panel(Text(prompt.system), title="system message", title_align="left"))
-    console.print(Panel(Text(prompt.user), title=f"user message ({len(first)} pairs)", title_align="left"))
+    console.print(Panel(Text(prompt.user), title=f"user message ({bill['pairs_shown']} pairs)", title_align="left"))
 
-    llm = is_llm(spec.llm.labeller)
-    model = spec.llm.labeller if llm else REFERENCE_MODEL
-    tokens = count_tokens(model, prompt.messages)
-    system_tokens = count_tokens(model, prompt.messages[:1])
-    other_style = "verbose" if spec.prompt.serialization == "compact" else "compact"
-    other_tokens = count_tokens(model, PromptBuilder(spec, style=other_style).prompts(first)[0].messages)
-    per_pair = (tokens - system_tokens) / len(first)
-    reply_tokens = count_tokens(model, [{"role": "assistant", "content": reply_example(k)}])
-    samples, max_tokens = spec.llm.samples, spec.llm.max_tokens
-    use_n = supports_n(model) if spec.llm.use_n is None else spec.llm.use_n
-    pricing = Pricing(model, spec.llm)
-    calls = 1 if use_n else samples
-    expected = pricing.cost(calls * tokens, samples * reply_tokens)
-    worst = pricing.estimate(tokens, samples, max_tokens, use_n)
-    run_pairs = labelling_schedule(spec)
-    run_prompts = math.ceil(run_pairs / k)
-
+    b = bill
     table = Table(title=escape(f"dry run: {spec.task.name}"), show_header=False)
-    note = "" if llm else f" (labeller is {spec.llm.labeller!r}; counted as {REFERENCE_MODEL}, the paper's model)"
-    table.add_row("model", Text(model + note))
+    table.add_row("model", Text(b["model"] + b["note"]))
     table.add_row("serialization", spec.prompt.serialization)
-    table.add_row("tokens per prompt", f"{tokens} (system {system_tokens})")
-    table.add_row("tokens per pair", f"{per_pair:.0f} (user message / pairs)")
-    table.add_row(f"tokens per prompt if {other_style}", str(other_tokens))
-    table.add_row("samples per prompt", f"{samples} ({'one call with n' if use_n else 'one call each'})")
-    table.add_row("prices", Text(pricing.source))
-    table.add_row("cost of one prompt", f"{usd(expected)} expected, {usd(worst)} at most (max_tokens {max_tokens})")
-    table.add_row("run schedule", f"{run_pairs} pairs = {spec.preference.initial_pairs} initial + "
-                  f"{spec.train.iterations // spec.preference.relabel_interval} rounds x "
-                  f"{spec.preference.relabel_interval * spec.preference.pairs_per_iteration}; {run_prompts} prompts")
-    run_expected = None if expected is None else expected * run_prompts
-    run_worst = None if worst is None else worst * run_prompts
-    table.add_row("cost of the run", f"{usd(run_expected)} expected, {usd(run_worst)} at most; "
+    table.add_row("tokens per prompt", f"{b['tokens_per_prompt']} (system {b['system_tokens']})")
+    table.add_row("tokens per pair", f"{b['tokens_per_pair']:.0f} (user message / pairs)")
+    table.add_row(f"tokens per prompt if {b['other_style']}", str(b["other_style_tokens"]))
+    table.add_row("samples per prompt", f"{b['samples']} ({'one call with n' if b['use_n'] else 'one call each'})")
+    table.add_row("prices", Text(b["prices"]))
+    table.add_row("cost of one prompt", f"{usd(b['prompt_cost_expected'])} expected, {usd(b['prompt_cost_max'])} "
+                  f"at most (max_tokens {b['max_tokens']})")
+    table.add_row("run schedule", schedule_text(spec, b["run_pairs"], b["run_prompts"]))
+    table.add_row("cost of the run", f"{usd(b['run_cost_expected'])} expected, {usd(b['run_cost_max'])} at most; "
                   f"cap max_cost_usd = ${spec.llm.max_cost_usd:g}")
+    if b["cached_input_price"] is not None:
+        applies = ("the system message is cached" if b["prefix_cacheable"] else
+                   f"no saving: the system message is under the {MIN_CACHED_PREFIX}-token minimum a cache needs")
+        table.add_row("with a prompt cache", f"{usd(b['run_cost_cached_prefix'])} expected (cached input "
+                      f"${b['cached_input_price'] * 1e6:g}/M tokens; {applies})")
     console.print(table)
-    return {"model": model, "tokens_per_prompt": tokens, "system_tokens": system_tokens,
-            "tokens_per_pair": per_pair, "other_style_tokens": other_tokens, "prompt_cost_expected": expected,
-            "prompt_cost_max": worst, "run_pairs": run_pairs, "run_prompts": run_prompts,
-            "run_cost_expected": run_expected, "run_cost_max": run_worst, "prices": pricing.source}
+    return b
 
 
 def print_summary(batch: LabelBatch, console: Console) -> None:

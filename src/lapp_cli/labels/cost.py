@@ -31,15 +31,25 @@ def prompt_estimate(counted_tokens: int) -> int:
     return int(counted_tokens * 1.05) + 16
 
 
+# Providers bill a cached prompt prefix at a lower price only from this many prompt tokens (OpenAI's rule).
+MIN_CACHED_PREFIX = 1024
+
+
 class Pricing:
     def __init__(self, model: str, llm: LlmSpec) -> None:
         self.model = model
         self._in = self._out = None
+        self.cached_input: float | None = None  # USD per cached prompt token, where the price map has one
         try:
-            inp, out = import_litellm().cost_per_token(model=model, prompt_tokens=1_000_000,
-                                                       completion_tokens=1_000_000)
+            litellm = import_litellm()
+            inp, out = litellm.cost_per_token(model=model, prompt_tokens=1_000_000, completion_tokens=1_000_000)
             self._in, self._out = float(inp) / 1e6, float(out) / 1e6
             self.source = "litellm price map"
+            try:
+                cached = litellm.get_model_info(model).get("cache_read_input_token_cost")
+                self.cached_input = None if cached is None else float(cached)
+            except Exception:  # no entry with cache prices: cached tokens are billed as input
+                self.cached_input = None
         except Exception:  # litellm raises several types for a model it cannot price
             if llm.price_input_per_mtok is not None and llm.price_output_per_mtok is not None:
                 self._in, self._out = llm.price_input_per_mtok / 1e6, llm.price_output_per_mtok / 1e6
@@ -51,10 +61,13 @@ class Pricing:
     def known(self) -> bool:
         return self._in is not None
 
-    def cost(self, prompt_tokens: int, completion_tokens: int) -> float | None:
+    def cost(self, prompt_tokens: int, completion_tokens: int, cached_tokens: int = 0) -> float | None:
+        """USD of one call; ``cached_tokens`` of the prompt tokens at the cached-input price (when known)."""
         if self._in is None or self._out is None:
             return None
-        return prompt_tokens * self._in + completion_tokens * self._out
+        cached = min(max(cached_tokens, 0), prompt_tokens)
+        cached_price = self._in if self.cached_input is None else self.cached_input
+        return (prompt_tokens - cached) * self._in + cached * cached_price + completion_tokens * self._out
 
     def estimate(self, counted_prompt_tokens: int, samples: int, max_tokens: int, use_n: bool) -> float | None:
         """Worst-case cost of getting ``samples`` replies: one call with n, or one call per sample."""

@@ -315,7 +315,9 @@ class LitellmLabeller:
                 usage = getattr(response, "usage", None)
                 p_tok = int(getattr(usage, "prompt_tokens", 0) or 0)
                 c_tok = int(getattr(usage, "completion_tokens", 0) or 0)
-                cost = self.pricing.cost(p_tok, c_tok) if usage is not None else estimate
+                # a provider's prompt cache bills the reused prefix at its cached-input price
+                cached = int(getattr(getattr(usage, "prompt_tokens_details", None), "cached_tokens", 0) or 0)
+                cost = self.pricing.cost(p_tok, c_tok, cached) if usage is not None else estimate
                 self._settle(estimate, cost)
                 stats["requests"] += 1
                 stats["prompt_tokens"] += p_tok

@@ -42,9 +42,10 @@ class _QuietServer(ThreadingHTTPServer):
 
 class LoopbackServer:
     def __init__(self, answer: Answer = default_answer, latency: float = 0.0, usage_prompt_tokens: int = 1000,
-                 usage_completion_tokens_per_choice: int = 15) -> None:
+                 usage_completion_tokens_per_choice: int = 15, usage_cached_tokens: int = 0) -> None:
         self.answer, self.latency = answer, latency
         self.usage = (usage_prompt_tokens, usage_completion_tokens_per_choice)
+        self.cached_tokens = usage_cached_tokens  # reported as prompt_tokens_details.cached_tokens, as OpenAI does
         self.faults: deque[Any] = deque()
         self.requests: list[dict[str, Any]] = []
         self.authorization: list[str] = []  # Authorization headers seen (memory only), to check the key was sent
@@ -121,6 +122,8 @@ class LoopbackServer:
                     "choices": [{"index": i, "message": {"role": "assistant", "content": t}, "finish_reason": "stop"}
                                 for i, t in enumerate(texts)],
                     "usage": {"prompt_tokens": p_tok, "completion_tokens": c_tok * n,
-                              "total_tokens": p_tok + c_tok * n}})
+                              "total_tokens": p_tok + c_tok * n,
+                              **({"prompt_tokens_details": {"cached_tokens": server.cached_tokens}}
+                                 if server.cached_tokens else {})}})
 
         return Handler

@@ -164,11 +164,13 @@ def _train_group(ids: list[int], cfg: NetConfig, spec: PreferenceSpec, data: dic
 
 def fit_ensemble(features: np.ndarray | Tensor, labels: np.ndarray | Tensor, spec: PreferenceSpec, *,
                  layout: FeatureLayout | None = None, seed: int = 0, group_size: int | None = None,
-                 device: str = "cpu", on_epoch: EpochCallback | None = None
+                 device: str = "cpu", on_epoch: EpochCallback | None = None, committee: bool | None = None
                  ) -> tuple[PreferenceReward, FitReport]:
     """Fit on raw pair features (P, 2, T, D) and labels (P,) in {0, 0.5, 1}; NaN labels are dropped.
 
     ``group_size``: members stacked per batched pass (1 = one at a time; None = 1 on a CPU, all M on a GPU).
+    ``committee``: also keep every member (``reward.committee``) for the query rules; None = when
+    ``spec.queries`` needs them.
     """
     started = time.perf_counter()
     x = torch.as_tensor(np.asarray(features, dtype=np.float32))
@@ -200,6 +202,9 @@ def fit_ensemble(features: np.ndarray | Tensor, labels: np.ndarray | Tensor, spe
         members[i].kept = True
     params = {k: torch.stack([results[i][0][k] for i in kept]) for k in results[0][0]}
     reward = PreferenceReward(cfg, params, mean.to(device), std.to(device), layout)
+    if spec.queries.needs_committee if committee is None else committee:
+        every = {k: torch.stack([results[i][0][k] for i in range(m)]) for k in results[0][0]}
+        reward.committee = PreferenceReward(cfg, every, mean.to(device), std.to(device), layout)
     with torch.no_grad():
         val_ret = reward.segment_rewards(x[va].reshape(-1, *x.shape[2:])).sum(-1).reshape(-1, 2).cpu()
     report = FitReport(members, kept, len(tr), len(va), float(preference_accuracy(val_ret, y[va])),

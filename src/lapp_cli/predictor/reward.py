@@ -55,6 +55,8 @@ class PreferenceReward:
             raise ValueError(f"feature layout has {layout.dim} columns, the network takes {config.input_dim}")
         self.layout = layout
         self.report = report
+        # every member of the fit, the kept ones included, for the query rules (None: only the kept)
+        self.committee: PreferenceReward | None = None
 
     # ------------------------------------------------------------ facts
     @property
@@ -75,8 +77,15 @@ class PreferenceReward:
         return self.mean.device
 
     def to(self, device: str | torch.device) -> PreferenceReward:
-        return PreferenceReward(self.config, {k: v.to(device) for k, v in self.params.items()},
-                                self.mean.to(device), self.std.to(device), self.layout, self.report)
+        moved = PreferenceReward(self.config, {k: v.to(device) for k, v in self.params.items()},
+                                 self.mean.to(device), self.std.to(device), self.layout, self.report)
+        moved.committee = None if self.committee is None else self.committee.to(device)
+        return moved
+
+    @property
+    def voters(self) -> PreferenceReward:
+        """The members a query rule asks: the whole committee when it was kept, else the kept members."""
+        return self.committee if self.committee is not None else self
 
     # ------------------------------------------------------------ evaluation
     def normalise(self, x: Tensor) -> Tensor:
@@ -125,6 +134,8 @@ class PreferenceReward:
                            "layout": None if self.layout is None else self.layout.to_json(),
                            "report": None if self.report is None else self.report.to_json()}, indent=1)
         payload: dict[str, Any] = {f"param.{k}": v.cpu().contiguous() for k, v in self.params.items()}
+        if self.committee is not None:  # same network and normalisation, more members
+            payload |= {f"committee.{k}": v.cpu().contiguous() for k, v in self.committee.params.items()}
         payload |= {"norm.mean": self.mean.cpu(), "norm.std": self.std.cpu(), "meta": meta}
 
         def write(fh: Any) -> None:
@@ -153,8 +164,14 @@ class PreferenceReward:
                 raise ValueError("no network parameters")
             layout = None if meta["layout"] is None else FeatureLayout.from_json(meta["layout"])
             report = None if meta["report"] is None else FitReport.from_json(meta["report"])
-            return cls(NetConfig.from_json(meta["config"]), params, payload["norm.mean"], payload["norm.std"],
-                       layout, report)
+            config = NetConfig.from_json(meta["config"])
+            model = cls(config, params, payload["norm.mean"], payload["norm.std"], layout, report)
+            every = {k[10:]: v for k, v in payload.items() if isinstance(k, str) and k.startswith("committee.")}
+            if every:
+                if set(every) != set(params) or not all(isinstance(v, Tensor) for v in every.values()):
+                    raise ValueError("committee parameters do not match the network's")
+                model.committee = cls(config, every, payload["norm.mean"], payload["norm.std"], layout)
+            return model
         except PredictorFileError:
             raise
         except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, RecursionError) as exc:

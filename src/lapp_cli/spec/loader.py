@@ -512,6 +512,12 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
     if sampling not in PAIR_SELECTORS:
         problems.append((("preference", "sampling"), f"unknown pair selector {sampling!r}"
                          f"{close_match(sampling, PAIR_SELECTORS)}; installed: {', '.join(PAIR_SELECTORS)}"))
+    from lapp_cli.predictor.queries import QUERY_RULES
+
+    rule = spec.preference.queries.rule
+    if rule not in QUERY_RULES:
+        problems.append((("preference", "queries", "rule"), f"unknown query rule {rule!r}"
+                         f"{close_match(rule, QUERY_RULES)}; installed: {', '.join(QUERY_RULES)}"))
     backends = known_backends()
     if spec.sim.backend not in backends:
         problems.append((("sim", "backend"), f"unknown backend {spec.sim.backend!r}"

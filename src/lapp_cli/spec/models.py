@@ -402,6 +402,33 @@ class TeacherSpec(Strict):
     seed: int | None = Field(None, description="noise and tie-break seed; None = sim.seed")
 
 
+class QuerySpec(Strict):
+    """Which sampled pairs the labeller is asked about, and how many per round (active selection)."""
+
+    rule: str = Field("uniform", description="query rule: 'uniform' (at random), 'disagreement' (the ensemble "
+                      "members' preference probabilities spread most), 'entropy' (the ensemble mean closest to "
+                      "0.5) or an installed plug-in's name")
+    candidates: int = Field(1, ge=1, le=64, description="candidate pairs sampled per pair asked about; the rule "
+                            "keeps the best of them (1 = no choice)")
+    uniform_share: float = Field(0.0, ge=0, le=1, description="share of each iteration's pairs taken at random "
+                                 "among the candidates before the rule picks the rest")
+    decay: float = Field(1.0, gt=0, le=1, description="pairs_per_iteration is multiplied by this after every "
+                         "relabel round")
+    min_pairs_per_iteration: int = Field(1, ge=0, description="the floor of the decayed pairs per iteration")
+    stop_after_stable: int = Field(0, ge=0, description="stop asking after this many relabel rounds in a row "
+                                   "with a stable predictor (0 = never stop); asking resumes when the ensemble "
+                                   "disagrees again on the policy's new segments")
+    stable_accuracy: float = Field(0.02, ge=0, le=1, description="a round is stable when validation accuracy "
+                                   "moved at most this much ...")
+    stable_disagreement: float = Field(0.05, ge=0, le=0.5, description="... and the members' mean spread of "
+                                       "the preference probability over the candidates was below this")
+
+    @property
+    def needs_committee(self) -> bool:
+        """Whether choosing or stopping reads every ensemble member's prediction."""
+        return self.rule != "uniform" or self.candidates > 1 or self.stop_after_stable > 0
+
+
 class PreferenceSpec(Strict):
     enabled: bool = Field(True, description="false = PPO on the environment reward alone")
     beta: float = Field(1.0, ge=0, description="PPO reward = r_E + beta * r_p (predicted preference reward)")
@@ -434,6 +461,8 @@ class PreferenceSpec(Strict):
     weight_decay: float = Field(1e-4, ge=0, description="predictor weight decay")
     batch_size: int = Field(256, ge=1, description="predictor batch size, pairs")
     background: bool = Field(True, description="label and refit in a background thread while PPO goes on")
+    queries: QuerySpec = Field(default_factory=QuerySpec, description="active pair selection and the query "
+                               "schedule")
 
     @model_validator(mode="after")
     def _consistent(self) -> PreferenceSpec:

@@ -84,3 +84,7 @@ class RunLogger:
             w.add_scalar("llm/cost_usd", info["cost"], it)
         if info["agreement"] is not None:
             w.add_scalar("labels/scripted_agreement", info["agreement"], it)
+        if "pairs_per_iteration" in info:  # the query schedule (rounds of the loop, not the initial set alone)
+            w.add_scalar("queries/pairs_per_iteration", info["pairs_per_iteration"], it)
+        if info.get("query_spread") is not None:
+            w.add_scalar("queries/member_spread", info["query_spread"], it)

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from lapp_cli.pairs import PairSet
+from lapp_cli.predictor.queries import QueryPlan, select_queries
 from lapp_cli.spec.models import TaskSpec
 
 if TYPE_CHECKING:
@@ -177,6 +178,7 @@ class PreferenceSchedule:
         self.pending: list[PairSet] = []
         self.inflight: tuple[concurrent.futures.Future[RelabelResult], PairSet] | None = None
         self.totals = Totals()
+        self.queries = QueryPlan()
         self.last_report: Any = None
         self.last_batch: Any = None
         self.rounds: list[dict[str, Any]] = []  # applied rounds the run logger has not taken yet
@@ -215,13 +217,53 @@ class PreferenceSchedule:
         assert self.buffer is not None
         pref = self.spec.preference
         self.buffer.end_iteration(it)
-        pairs = self.buffer.sample_pairs(pref.pairs_per_iteration, source=pref.sampling, iteration=it)
-        if len(pairs):
-            self.pending.append(pairs)
+        wanted = self.queries.pairs_per_iteration(pref)
+        if wanted:
+            pairs = self._ask(wanted, it)
+            if len(pairs):
+                self.pending.append(pairs)
+        elif (it + 1) % pref.relabel_interval == 0:
+            self._probe(it)
         if (it + 1) % pref.relabel_interval == 0 and self.pending:
             if self.inflight is not None:  # the previous job is still running: wait, never queue two
                 self.collect(wait=True)
             self.launch(it)
+
+    def _candidates(self, n: int, it: int) -> PairSet:
+        assert self.buffer is not None
+        pref = self.spec.preference
+        return self.buffer.sample_pairs(n, source=pref.sampling, iteration=it)
+
+    def _ask(self, n: int, it: int) -> PairSet:
+        """This iteration's pairs to label: ``n`` of ``queries.candidates`` times as many, chosen by the
+        query rule; they take consecutive pair ids (the candidates left out give theirs back)."""
+        assert self.buffer is not None and self.listener is not None
+        q = self.spec.preference.queries
+        if not q.needs_committee:
+            return self._candidates(n, it)
+        first = self.buffer.next_pair_id
+        candidates = self._candidates(n * q.candidates, it)
+        model = self.listener.model
+        chosen, spread = select_queries(candidates, n, q, None if model is None else model.voters, self.buffer.rng)
+        self.queries.observe(spread)
+        pairs = candidates.subset(chosen)
+        pairs.pair_id = np.arange(first, first + len(pairs), dtype=np.int64)
+        self.buffer.next_pair_id = first + len(pairs)
+        return pairs
+
+    def _probe(self, it: int) -> None:
+        """Not asking (a stable predictor): do the members disagree on the policy's new segments?"""
+        assert self.buffer is not None and self.listener is not None
+        pref, model = self.spec.preference, self.listener.model
+        if model is None:
+            return
+        first = self.buffer.next_pair_id
+        candidates = self._candidates(pref.pairs_per_iteration * pref.queries.candidates, it)
+        self.buffer.next_pair_id = first  # nothing is labelled: no pair id is used
+        _, spread = select_queries(candidates, 0, pref.queries, model.voters, self.buffer.rng)
+        if self.queries.probe(pref.queries, spread):
+            self.log(f"queries: the ensemble disagrees again (spread {spread:.3f}) at iteration {it}: asking for "
+                     f"{self.queries.pairs_per_iteration(pref)} pairs per iteration")
 
     def finish(self) -> None:
         """After the last iteration: wait for a running job."""
@@ -289,11 +331,14 @@ class PreferenceSchedule:
         failed = result.model is None
         totals.failed_rounds += int(failed)
         totals.failed_in_a_row = totals.failed_in_a_row + 1 if failed else 0
+        query_spread = self.queries.disagreement
         if not failed:
             self.dataset = result.dataset
             self.listener.set_model(result.model)
             totals.refits += 1
             self.last_report = result.report
+            if result.iteration >= 0:  # the initial set is not a round of the schedule
+                self._end_query_round(result.report.val_accuracy)
         self.last_batch = batch
         outcome = (f"no usable label: the predictor is kept (failed round {totals.failed_in_a_row} in a row)"
                    if failed else f"predictor val acc {result.report.val_accuracy:.3f}")
@@ -306,7 +351,8 @@ class PreferenceSchedule:
             self.log("LLM budget cap reached: " + "; ".join(batch.notes))
         elif batch.notes and (failed or counts.request_errors or counts.failed_prompts):
             self.log("labelling: " + "; ".join(batch.notes))
-        self.rounds.append(self._round_info(result))
+        self.rounds.append({**self._round_info(result), "query_spread": query_spread,
+                            "pairs_per_iteration": self.queries.pairs_per_iteration(self.spec.preference)})
         if failed and totals.failed_in_a_row >= self.spec.llm.max_failed_rounds:
             why = (f"{totals.failed_in_a_row} labelling rounds in a row gave no usable label "
                    f"({counts.request_errors} failed requests, {counts.failed_prompts} failed prompts in the last)")
@@ -314,6 +360,14 @@ class PreferenceSchedule:
                 raise LabellingFailed(f"{why}; stopping (llm.on_failure = 'stop')")
             self.log(f"warning: {why}; training goes on with the current predictor "
                      "(llm.on_failure = 'stop' would end the run here)")
+
+    def _end_query_round(self, val_accuracy: float) -> None:
+        q, was_asking = self.spec.preference.queries, self.queries.asking
+        self.queries.end_round(q, val_accuracy)
+        if was_asking and not self.queries.asking:
+            self.log(f"queries: predictor stable for {self.queries.stable_rounds} rounds (accuracy within "
+                     f"{q.stable_accuracy:g}, member spread under {q.stable_disagreement:g}): no more questions "
+                     "until the ensemble disagrees again")
 
     def _round_info(self, result: RelabelResult) -> dict[str, Any]:
         """What the run logger plots of one applied round (the counters as they stand now)."""
@@ -333,7 +387,7 @@ class PreferenceSchedule:
         pending = list(self.pending) + ([self.inflight[1]] if self.inflight is not None else [])
         model = self.listener.model if self.listener is not None else None
         state = {"totals": self.totals.__dict__, "next_pair_id": self.next_pair_id,
-                 "inflight": self.inflight is not None, "pair_ids": "sampled"}
+                 "inflight": self.inflight is not None, "pair_ids": "sampled", "queries": self.queries.to_state()}
         return model, self.dataset, PairSet.concat(pending) if pending else None, state
 
     @property
@@ -347,6 +401,7 @@ class PreferenceSchedule:
         totals = Totals.from_state(state["totals"])
         next_pair_id, inflight = int(state["next_pair_id"]), bool(state["inflight"])
         self.totals, self.relabel_on_resume = totals, inflight
+        self.queries = QueryPlan.from_state(state["queries"]) if "queries" in state else QueryPlan()
         # before "pair_ids" was recorded the counter was the trainer's, and pending pairs got ids at launch
         self._reid_pending = state.get("pair_ids") != "sampled"
         if self.buffer is not None:
