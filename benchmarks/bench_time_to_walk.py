@@ -72,7 +72,7 @@ def one_run(task: str, mode: str, seed: int, args: argparse.Namespace, root: Pat
     reached: dict[str, float | None] = {"minutes": None, "env_steps": None, "iteration": None}
     last: dict[str, float] = {}
     saved_checkpoints = checkpoint_points(run)  # lapp's own reader of a run's checkpoint metadata
-    for iteration, saved, steps, _ in saved_checkpoints:
+    for iteration, saved, steps, *_ in saved_checkpoints:
         if iteration < args.eval_from and iteration != saved_checkpoints[-1][0]:
             continue
         last = evaluate(run, iteration, args.episodes)

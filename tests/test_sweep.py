@@ -178,6 +178,7 @@ def _synthetic_sweep(tmp_path: Path) -> SweepDir:
               "slow": [[0.6, 0.5, 0.4], [0.6, 0.5, 0.09], [0.6, 0.5, 0.3]]}
     for trial in trials:
         rows = [{"iteration": 10 * (k + 1), "env_steps": 1000 * (k + 1), "minutes": 2.0 * (k + 1),
+                 "labels": 100 * (k + 1),
                  "metrics": {"velocity_error": {"mean": e, "std": 0.0}}}
                 for k, e in enumerate(errors[trial.setting][trial.seed])]
         trial.state = "evaluated"
@@ -194,12 +195,14 @@ def test_the_report_aggregates_seeds_and_the_time_to_criterion_exactly(tmp_path:
     assert last["n"] == 3 and last["mean"] == pytest.approx((0.05 + 0.09 + 0.2) / 3)
     assert last["std"] == pytest.approx(0.0776, abs=1e-4)
     assert [s["reached"] and s["reached"]["iteration"] for s in fast["seeds"]] == [20, 30, None]
-    assert fast["to_criterion"] == {"reached": 2, "of": 3, "minutes_median": 6.0, "env_steps_median": 3000}
+    assert fast["to_criterion"] == {"reached": 2, "of": 3, "minutes_median": 6.0, "env_steps_median": 3000,
+                                    "labels_median": 300}
     # one seed of three reached: the median seed did not
-    assert slow["to_criterion"] == {"reached": 1, "of": 3, "minutes_median": None, "env_steps_median": None}
+    assert slow["to_criterion"] == {"reached": 1, "of": 3, "minutes_median": None, "env_steps_median": None,
+                                    "labels_median": None}
     table = markdown(summary)
-    assert "| plane | fast | 3 | 30 | 0.113 ± 0.078 | 2/3 | 6.0 | 3,000 |" in table
-    assert "| plane | slow | 3 | 30 | 0.263 ± 0.16 | 1/3 | not reached | not reached |" in table
+    assert "| plane | fast | 3 | 30 | 0.113 ± 0.078 | 2/3 | 6.0 | 3,000 | 300 |" in table
+    assert "| plane | slow | 3 | 30 | 0.263 ± 0.16 | 1/3 | not reached | not reached | not reached |" in table
     out = lapp("report", str(sweep.path), "--out", str(tmp_path / "report"))
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "report" / "curves.png").stat().st_size > 10_000

@@ -104,15 +104,17 @@ def summarize(spec: SweepSpec, cells: list[Cell], metrics: Sequence[str] | None 
             hit = first_meeting(cell.evals[trial.id], criterion) if criterion else None
             seeds.append({"id": trial.id, "seed": trial.seed, "state": trial.state, "run": trial.run,
                           "evaluated": len(cell.evals[trial.id]),
-                          "reached": None if hit is None else {k: hit[k] for k in ("iteration", "minutes",
-                                                                                   "env_steps")}})
+                          "reached": None if hit is None else {k: hit.get(k) for k in ("iteration", "minutes",
+                                                                                       "env_steps", "labels")}})
         entry: dict[str, Any] = {"task": cell.task, "setting": cell.setting, "seeds": seeds, "checkpoints": points}
         if criterion:
             reached = [s["reached"] for s in seeds]
             entry["to_criterion"] = {
                 "reached": sum(r is not None for r in reached), "of": len(reached),
                 "minutes_median": _median_reached([None if r is None else r["minutes"] for r in reached]),
-                "env_steps_median": _median_reached([None if r is None else r["env_steps"] for r in reached])}
+                "env_steps_median": _median_reached([None if r is None else r["env_steps"] for r in reached]),
+                "labels_median": _median_reached([None if r is None or r["labels"] is None else r["labels"]
+                                                  for r in reached])}
         out.append(entry)
     return {"sweep": spec.sweep.name, "seeds": spec.sweep.seeds, "iterations": spec.sweep.iterations,
             "criterion": {m: b.model_dump(exclude_none=True) for m, b in criterion.items()}, "cells": out}
@@ -132,7 +134,8 @@ def markdown(summary: dict[str, Any]) -> str:
     names = sorted({m for c in cells for p in c["checkpoints"] for m in p["metrics"]})
     crit = bool(summary["criterion"])
     head = ["task", "setting", "seeds", "iteration", *names] + (["reached", "minutes (median)",
-                                                                 "env steps (median)"] if crit else [])
+                                                                 "env steps (median)", "labels (median)"]
+                                                                if crit else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in cells:
         full = [p for p in c["checkpoints"] if p["seeds"] == len(c["seeds"])]
@@ -144,7 +147,8 @@ def markdown(summary: dict[str, Any]) -> str:
             t = c["to_criterion"]
             row += [f"{t['reached']}/{t['of']}",
                     "not reached" if t["minutes_median"] is None else f"{t['minutes_median']:.1f}",
-                    "not reached" if t["env_steps_median"] is None else _steps(t["env_steps_median"])]
+                    "not reached" if t["env_steps_median"] is None else _steps(t["env_steps_median"]),
+                    "not reached" if t.get("labels_median") is None else f"{t['labels_median']:,.0f}"]
         lines.append("| " + " | ".join(row) + " |")
     for c in cells:
         if not c["checkpoints"]:

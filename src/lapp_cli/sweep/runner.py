@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.sweep.spec import SweepSpec
@@ -66,8 +66,18 @@ def _newest_run(run_root: Path) -> str | None:
     return str(runs[-1].parent) if runs else None
 
 
-def checkpoint_points(run: Path) -> list[tuple[int, float, int, float | None]]:
-    """(iteration, saved at (epoch s), env steps, cost USD) of the run's complete checkpoints, in order."""
+class Point(NamedTuple):
+    """What a complete checkpoint's metadata says about how far its run had come."""
+
+    iteration: int
+    saved: float  # epoch seconds
+    env_steps: int
+    cost: float | None  # USD paid for labels (None: unknown)
+    labels: int  # usable labels gathered
+
+
+def checkpoint_points(run: Path) -> list[Point]:
+    """The run's complete checkpoints, in order."""
     from lapp_cli.training.rundir import RunDir, read_meta
 
     rundir = RunDir(run)
@@ -75,10 +85,11 @@ def checkpoint_points(run: Path) -> list[tuple[int, float, int, float | None]]:
             if rundir.incomplete_reason(folder) is None]
 
 
-def _point(meta: dict[str, Any]) -> tuple[int, float, int, float | None]:
-    cost = meta.get("cost_usd")
-    return (int(meta["iteration"]), datetime.fromisoformat(str(meta.get("saved_at"))).timestamp(),
-            int(meta.get("env_steps", 0)), float(cost) if isinstance(cost, (int, float)) else None)
+def _point(meta: dict[str, Any]) -> Point:
+    cost, labels = meta.get("cost_usd"), meta.get("labels_usable")
+    return Point(int(meta["iteration"]), datetime.fromisoformat(str(meta.get("saved_at"))).timestamp(),
+                 int(meta.get("env_steps", 0)), float(cost) if isinstance(cost, (int, float)) else None,
+                 int(labels) if isinstance(labels, int) else 0)
 
 
 def spent(trial: Trial) -> float:
@@ -88,7 +99,7 @@ def spent(trial: Trial) -> float:
     if trial.run is None or not Path(trial.run).is_dir():
         return 0.0
     newest = RunDir(trial.run).latest_checkpoint()
-    return (_point(read_meta(newest))[3] or 0.0) if newest is not None else 0.0
+    return (_point(read_meta(newest)).cost or 0.0) if newest is not None else 0.0
 
 
 def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
@@ -101,7 +112,7 @@ def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
     points = checkpoint_points(Path(trial.run))
     wanted = (points if ev.checkpoints == "all" else points[-1:] if ev.checkpoints == "latest"
               else [p for p in points if p[0] in set(ev.checkpoints)])
-    for iteration, saved, env_steps, _ in wanted:
+    for iteration, saved, env_steps, _, labels in wanted:
         if iteration in done:
             continue
         cmd = [*lapp_command(), "eval", trial.run, "--checkpoint", str(iteration), "--metric", ",".join(ev.metrics),
@@ -111,7 +122,7 @@ def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
         if out.returncode != 0:
             raise RuntimeError(f"lapp eval of checkpoint {iteration} failed: {out.stderr.strip()[-300:]}")
         metrics = {name: {k: s[k] for k in ("mean", "std")} for name, s in json.loads(out.stdout)["metrics"].items()}
-        rows.append({"iteration": iteration, "env_steps": env_steps,
+        rows.append({"iteration": iteration, "env_steps": env_steps, "labels": labels,
                      "minutes": trial.active_seconds(saved) / 60.0, "metrics": metrics})
         sweep.save_eval(trial.id, rows)
 
