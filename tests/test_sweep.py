@@ -313,3 +313,16 @@ def test_every_shipped_experiment_is_a_valid_sweep(path: Path) -> None:
     trials = expand(spec)
     assert len(trials) == len(spec.sweep.tasks) * len(spec.settings) * len(spec.sweep.seeds) >= 6
     check_trials(spec, trials, path)  # every task and override resolves
+
+
+def test_set_overrides_sweep_keys_and_a_warm_start_sweep_refuses_to_run_without_its_source() -> None:
+    out = lapp("sweep", str(ROOT / "experiments" / "plane.toml"), "--dry-run", "--set", "sweep.iterations=7",
+               "--set", "sweep.seeds=[4]")
+    assert out.returncode == 0, out.stderr
+    commands = [line for line in out.stdout.splitlines() if ": train plane" in line]
+    assert len(commands) == 2 and all("--seed 4 " in c and "--iterations 7 " in c for c in commands)
+    refused = lapp("sweep", str(ROOT / "experiments" / "transfer.toml"), "--dry-run")
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "sweep.init_from" in refused.stderr and "--set" in refused.stderr
+    bad = lapp("sweep", str(ROOT / "experiments" / "plane.toml"), "--dry-run", "--set", "sweep.iterationz=7")
+    assert bad.returncode == 2 and "sweep.iterationz" in bad.stderr and "unknown key" in bad.stderr

@@ -336,11 +336,15 @@ def sweep(
     ray: Annotated[str | None, typer.Option(help="Run the trials on Ray: a cluster address, or 'local'.")] = None,
     parallel: Annotated[int | None, typer.Option(min=1, help="Trials at once, locally (sweep.parallel).")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="List the trials and their commands; run none.")] = False,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override a key of the sweep file, KEY=VALUE "
+                                                   "(TOML value), e.g. 'sweep.init_from=\"runs/plane/RUN\"'; "
+                                                   "repeatable.")] = None,
 ) -> None:
     """Train and evaluate every trial of a sweep: locally in a process pool or on a Ray cluster; resumable."""
     from lapp_cli.sweep.commands import run_sweep
 
-    raise typer.Exit(run_sweep(file, _console(), folder=dir_, ray=ray, parallel=parallel, dry_run=dry_run))
+    raise typer.Exit(run_sweep(file, _console(), folder=dir_, ray=ray, parallel=parallel, dry_run=dry_run,
+                               overrides=set_ or []))
 
 
 @app.command()

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.sweep.runner import INTERRUPTED, thread_overrides, train_command
-from lapp_cli.sweep.spec import SweepSpec, load_sweep
+from lapp_cli.sweep.spec import SweepSpec, dumps_sweep, load_sweep
 from lapp_cli.sweep.trials import SweepDir, Trial, expand
 
 if TYPE_CHECKING:
@@ -49,11 +49,27 @@ def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
         raise SpecError.many(problems)
 
 
+def resolve_source(spec: SweepSpec, file: Path) -> None:
+    """Every trial warm-starts from the same checkpoint, chosen once: ``latest`` and a run without a
+    checkpoint become an absolute folder and its checkpoint number."""
+    if spec.sweep.needs_init_from and not spec.sweep.init_from:
+        raise SpecError(file, "sweep.init_from", "this sweep warm-starts every trial from a trained run: name it, "
+                        "e.g. lapp sweep FILE --set 'sweep.init_from=\"runs/plane/RUN\"'")
+    if spec.sweep.init_from:
+        from lapp_cli.training.init_from import find_source
+
+        try:
+            spec.sweep.init_from = find_source(spec.sweep.init_from).recorded
+        except SpecError as exc:
+            raise SpecError(file, "sweep.init_from", exc.message) from None
+
+
 def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str | None = None,
-              parallel: int | None = None, dry_run: bool = False) -> int:
-    spec = load_sweep(file)
+              parallel: int | None = None, dry_run: bool = False, overrides: list[str] | None = None) -> int:
+    spec = load_sweep(file, overrides)
     if parallel is not None:
         spec.sweep.parallel = parallel
+    resolve_source(spec, file)
     trials = expand(spec)
     check_trials(spec, trials, file)
     folder = folder or Path("sweeps") / str(spec.sweep.name)
@@ -68,7 +84,9 @@ def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str
     from lapp_cli.io import check_writable
 
     check_writable(folder, "--dir", directory=True)
-    trials = sweep.create(file.read_text(encoding="utf-8"), trials)
+    # the folder keeps the sweep as it runs: with the overrides, and the warm-start source as resolved
+    as_run = dumps_sweep(spec) if overrides or spec.sweep.init_from else file.read_text(encoding="utf-8")
+    trials = sweep.create(as_run, trials)
     done = sum(t.state == "evaluated" for t in trials)
     _say(console, f"sweep {spec.sweep.name}: {len(trials)} trials ({done} already evaluated) in {folder}")
 

@@ -63,6 +63,8 @@ class SweepInfo(Strict):
     iterations: int | None = Field(None, ge=1, description="PPO iterations of every trial (None: the task's)")
     set: list[str] = Field(default_factory=list, description="--set overrides of every trial")
     init_from: str | None = Field(None, description="every trial starts from this run (lapp train --init-from)")
+    needs_init_from: bool = Field(False, description="the sweep is about warm starts: refuse to run until "
+                                  "init_from is given (e.g. --set 'sweep.init_from=\"runs/plane/RUN\"')")
     threads: int = Field(1, ge=1, description="MuJoCo and torch threads of one trial (and its Ray CPUs)")
     parallel: int | None = Field(None, ge=1, description="trials at once locally (default: cores // threads)")
     max_cost_usd: float | None = Field(None, ge=0, description="LLM budget of the whole sweep, USD (the sum "
@@ -97,14 +99,15 @@ class SweepSpec(Strict):
         return self.sweep.parallel or max(1, (os.cpu_count() or 1) // self.sweep.threads)
 
 
-def load_sweep(path: str | Path) -> SweepSpec:
-    """The sweep file, validated; SpecError naming the file and each bad key otherwise."""
-    from lapp_cli.spec.loader import read_toml
+def load_sweep(path: str | Path, overrides: list[str] | None = None) -> SweepSpec:
+    """The sweep file with ``--set KEY=VALUE`` overrides of its own keys (e.g. ``sweep.init_from="runs/..."``),
+    validated; SpecError naming the file and each bad key otherwise."""
+    from lapp_cli.spec.loader import apply_overrides, read_toml
 
     path = Path(path)
     if not path.is_file():
         raise SpecError(path, None, "sweep file not found")
-    data = read_toml(path)
+    data, _ = apply_overrides(read_toml(path), overrides or [])
     try:
         spec = SweepSpec.model_validate(data)
     except ValidationError as exc:
@@ -119,3 +122,10 @@ def load_sweep(path: str | Path) -> SweepSpec:
     if spec.sweep.name is None:
         spec.sweep.name = path.stem
     return spec
+
+
+def dumps_sweep(spec: SweepSpec) -> str:
+    """The sweep as it runs (file and overrides), as TOML: what a sweep folder keeps."""
+    import tomli_w
+
+    return tomli_w.dumps(spec.model_dump(mode="json", exclude_none=True))
