@@ -37,9 +37,10 @@ def problems(path: Path, overrides: list[str] | None = None) -> list[tuple[str |
 
 ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("prompt", "adaptive_template"): None,
                ("preference", "attention"): "banded", ("ppo", "scale_by_dt"): True,
-               ("ppo", "only_positive_env_reward"): False, ("train", "init_from"): None,
+               ("train", "init_from"): None,
                ("train", "init_critic"): False,
-               ("sim", "contact"): models.ContactSpec().model_dump(mode="json")}
+               ("sim", "contact"): models.ContactSpec().model_dump(mode="json"),
+               ("preference", "queries"): models.QuerySpec().model_dump(mode="json")}
 
 
 # Deliberate default changes since the snapshot (issue 14: plane.toml, which every task extends, sized for a
@@ -57,6 +58,11 @@ CHANGED_DEFAULTS = {
 # the one that stays put through a flip (tests/test_flip_attitude.py).
 FLIP_SAFE_TERMS = {"roll_sq": "flip_roll_sq", "yaw_sq": "flip_yaw_sq", "roll_rate_sq": "ang_vel_x",
                    "yaw_rate_sq": "ang_vel_z", "pitch_progress": "flip_progress"}
+JUMP_FAMILY = ("jump", "backflip")
+# Issue 14: the yaw-tracking weight of the plane reward (an alive bonus under forward-only commands), for the
+# tasks that inherit that reward; a task with its own [reward] keeps its own.
+YAW_WEIGHT = (0.5, 0.1)
+PLANE_REWARD = ("plane", "bounding", "cadence_high", "cadence_low", "plane_transfer")
 PLANE_DESCRIPTION = "Go2 locomotion on a flat plane, tracking a forward velocity command in [0, 1.5] m/s"
 
 
@@ -84,6 +90,8 @@ def consumer_view(spec: TaskSpec) -> dict[str, typing.Any]:
     assert rest["sim"].pop("entities") == {}  # added later too: the legged family has no scene entities
     for (section, key), default in ADDED_LATER.items():  # fields added after the snapshot, at their defaults
         assert rest[section].pop(key) == default, (section, key)
+    # added later too, and made plane's default (issue 14); the jump family keeps its penalties whole
+    assert rest["ppo"].pop("only_positive_env_reward") == (spec.task.name not in JUMP_FAMILY)
     rest["sim"]["init"]["default_joint_pos"] = joint_pose(rest["sim"]["init"]["default_joint_pos"])
     rest["teacher"].pop("criteria")
     for key in ("llm", "predictor", "predictor_components"):
@@ -113,6 +121,9 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
     init = old["rest"]["sim"]["init"]  # the snapshot's pose is by the joint groups the spec then required
     init["default_joint_pos"] = joint_pose(init["default_joint_pos"])
     with_changed_defaults(old["rest"])
+    if name in PLANE_REWARD:
+        assert old["rest"]["reward"]["tracking_ang_vel"]["weight"] == YAW_WEIGHT[0]
+        old["rest"]["reward"]["tracking_ang_vel"]["weight"] = YAW_WEIGHT[1]
     if name == "plane":
         old["rest"]["task"]["description"] = PLANE_DESCRIPTION
     view = consumer_view(load_task(TASKS / f"{name}.toml"))
