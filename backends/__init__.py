@@ -16,7 +16,8 @@ from typing import Any
 from lapp_backends.base import Backend, StepResult
 
 GROUP = "lapp.simulators"
-_BUILTIN = {"mujoco": "lapp_backends.mujoco:MujocoBackend", "pybullet": "lapp_backends.pybullet:PybulletBackend"}
+_BUILTIN = {"mujoco": "lapp_backends.mujoco:MujocoBackend", "pybullet": "lapp_backends.pybullet:PybulletBackend",
+            "warp": "lapp_backends.warp:WarpBackend"}
 
 
 def available() -> dict[str, str]:

@@ -24,6 +24,7 @@ from lapp_backends.base import Backend
 from lapp_backends.common import default_pose
 from lapp_backends.robots import load_robot
 
+from lapp_cli.spec import SpecError
 from lapp_cli.spec.models import SimSpec
 from lapp_cli.state import schema_for
 
@@ -85,7 +86,10 @@ def make(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch,
     built: list[Any] = []
 
     def build(sim: SimSpec, **kwargs: Any) -> Any:
-        built.append(cls(sim, **kwargs))
+        try:
+            built.append(cls(sim, **kwargs))
+        except SpecError as exc:  # a feature this backend refuses up front, by the key (e.g. warp's terrains)
+            pytest.skip(f"{name}: {exc}")
         return built[-1]
 
     build.cls = cls  # type: ignore[attr-defined]
@@ -185,11 +189,43 @@ class PybulletPoke(Poke):
         return np.array(out)
 
 
+class WarpPoke(Poke):
+    """Through the backend's host arrays, pushed to the warp device after a write."""
+
+    def joint_pos(self) -> np.ndarray:
+        return self.backend._qpos[:, 7:]
+
+    def _write(self) -> None:
+        self.backend._push_to_device(("qpos", "qvel"))
+
+    def break_env(self, env: int) -> None:
+        self.backend._qvel[env, 8] = np.nan
+        self._write()
+
+    def explode_env(self, env: int) -> None:
+        self.backend._qvel[env, 0] = 1e6
+        self._write()
+
+    def lay_on_back(self, env: int) -> None:
+        b = self.backend
+        b._qpos[env, 2], b._qpos[env, 3:7] = 0.05, (0.0, 1.0, 0.0, 0.0)
+        b._qpos[env, 7:] = b.default_joint_pos
+        b._qvel[env] = 0.0
+        self._write()
+        b._quietly(b._mjw.forward, b.wmodel, b.wdata)
+        b._pull_from_device()
+
+    def total_masses(self) -> np.ndarray:
+        return np.full(self.backend.num_envs, self.backend.model.body_mass.sum())
+
+
 def poke(backend: Any) -> Poke:
     """The poke for the backend's simulator; skips the test for a backend the suite cannot reach into."""
     from lapp_backends.mujoco import MujocoBackend
     from lapp_backends.pybullet import PybulletBackend
 
+    if type(backend).__name__ == "WarpBackend":  # a MujocoBackend subclass without mujoco.batch
+        return WarpPoke(backend)
     for cls, kind in ((MujocoBackend, MujocoPoke), (PybulletBackend, PybulletPoke)):
         if isinstance(backend, cls):
             return kind(backend)

@@ -32,7 +32,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-BUILTIN_BACKENDS = ("mujoco", "pybullet")
+BUILTIN_BACKENDS = ("mujoco", "pybullet", "warp")
 OVERRIDES = "--set"
 Loc = tuple[Any, ...]
 
@@ -522,11 +522,12 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
     if spec.sim.backend not in backends:
         problems.append((("sim", "backend"), f"unknown backend {spec.sim.backend!r}"
                          f"{close_match(spec.sim.backend, backends)}; installed: {', '.join(backends)}"))
-    elif spec.sim.backend == "pybullet":  # what PyBullet cannot build is a spec error, not a crash at run time
-        from lapp_backends.pybullet.support import check_supported
+    elif spec.sim.backend in ("pybullet", "warp"):  # what a backend cannot build is a spec error, not a crash
+        import importlib
 
+        support = importlib.import_module(f"lapp_backends.{spec.sim.backend}.support")
         try:
-            check_supported(spec.sim, file)
+            support.check_supported(spec.sim, file)
         except SpecError as exc:
             problems += [(_loc(p.key or "sim"), p.message) for p in exc.problems]
     for name, term in spec.reward.items():

@@ -227,6 +227,8 @@ class SimSpec(Strict):
     termination: TerminationSpec = Field(default_factory=TerminationSpec, description="episode terminations")
     init: InitSpec = Field(default_factory=InitSpec, description="reset state")
     contact: ContactSpec = Field(default_factory=ContactSpec, description="contact thresholds of the named state")
+    warp_device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$", description="the device the warp "
+                             "backend steps on: auto (CUDA when warp sees one), cpu, cuda or cuda:N")
     entities: dict[str, EntitySpec] = Field(default_factory=dict, description="where the robot family's scene "
                                             "entities (goals) are placed at reset, replacing the family's box")
 

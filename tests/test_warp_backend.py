@@ -1,0 +1,90 @@
+"""The warp backend on warp's CPU device: parity with the MuJoCo backend on the same compiled model, what it
+refuses, and a short real training run.  (The protocol itself is tests/test_backend_conformance.py's.)"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+from lapp_backends.mujoco import MujocoBackend
+
+from lapp_cli.spec import SpecError, load_task
+
+from .conftest import LAPP, ROOT, SMALL, TASKS
+from .test_backend_conformance import trot_action
+
+pytest.importorskip("mujoco_warp", reason="the warp extra is not installed (pip install 'lapp-cli[warp]')")
+
+from lapp_backends.warp import WarpBackend
+
+torch.set_num_threads(1)
+ENVS, SECONDS = 4, 1.0
+
+
+def plane_sim(backend: str = "mujoco", **changes: object):
+    spec = load_task(TASKS / "plane.toml", [f"sim.num_envs={ENVS}", "sim.warp_device='cpu'",
+                                            f"sim.backend='{backend}'"])
+    return spec.sim.model_copy(update=changes)
+
+
+@pytest.fixture(scope="module")
+def trots() -> dict[str, dict[str, np.ndarray]]:
+    """Both backends from the same spawns, driven by the same open-loop trot for one second."""
+    out = {}
+    for name, cls in (("mujoco", MujocoBackend), ("warp", WarpBackend)):
+        backend = cls(plane_sim(name))
+        steps = round(SECONDS / backend.dt)
+        record: dict[str, list[np.ndarray]] = {k: [] for k in ("base_height", "projected_gravity", "joint_pos",
+                                                                "feet_contacts")}
+        for k in range(steps):
+            backend.step(trot_action(k, backend.dt).repeat(ENVS, 1))
+            for key in record:
+                record[key].append(backend.state[key].numpy().copy())
+        backend.close()
+        out[name] = {k: np.stack(v) for k, v in record.items()}
+    return out
+
+
+def test_the_same_trot_moves_the_base_and_joints_the_same_way(trots) -> None:
+    mj, wp = trots["mujoco"], trots["warp"]
+    assert np.abs(mj["base_height"] - wp["base_height"]).max() < 0.02  # m
+    assert np.abs(mj["projected_gravity"] - wp["projected_gravity"]).max() < 0.05  # ~3 deg of tilt
+    assert np.abs(mj["joint_pos"] - wp["joint_pos"]).max() < 0.1  # rad
+    moved = np.abs(mj["joint_pos"][-1] - mj["joint_pos"][0]).max()
+    assert moved > 0.3  # the comparison is of a real gait, not of a robot at rest
+
+
+def test_the_feet_touch_the_ground_on_the_same_steps(trots) -> None:
+    agree = (trots["mujoco"]["feet_contacts"] > 0.5) == (trots["warp"]["feet_contacts"] > 0.5)
+    assert agree.mean() >= 0.9
+    assert 0.2 < trots["warp"]["feet_contacts"].mean() < 0.9  # the trot lifts feet and sets them down
+
+
+def test_what_warp_cannot_simulate_yet_is_one_spec_error_naming_the_key() -> None:
+    with pytest.raises(SpecError) as err:
+        load_task(TASKS / "stairs.toml", ["sim.backend='warp'"])
+    assert any(p.key == "sim.terrain.type" for p in err.value.problems)
+    with pytest.raises(SpecError) as err:
+        load_task(TASKS / "plane.toml", ["sim.backend='warp'", "sim.randomization.friction=[0.5, 1.0]"])
+    assert [p.key for p in err.value.problems] == ["sim.randomization.friction"]
+
+
+def test_without_the_warp_extra_the_backend_names_the_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mujoco_warp" else real(name, *a))
+    with pytest.raises(SpecError) as err:
+        load_task(TASKS / "plane.toml", ["sim.backend='warp'"])
+    assert "lapp-cli[warp]" in str(err.value)
+
+
+def test_two_iterations_of_lapp_train_on_warp(tmp_path) -> None:
+    sets = [a for item in [*SMALL, "train.iterations=2", "sim.backend='warp'", "sim.warp_device='cpu'",
+                           f"train.run_dir='{tmp_path}'"] for a in ("--set", item)]
+    out = subprocess.run([LAPP, "train", "plane", *sets], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "solver iterations limit" not in out.stdout + out.stderr  # warp's per-step notices stay quiet
+    (run,) = (tmp_path / "plane").iterdir()
+    assert (run / "checkpoints" / "000002" / "policy.pt").is_file()
