@@ -40,7 +40,7 @@ ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("
                ("train", "init_from"): None,
                ("train", "init_critic"): False,
                ("sim", "contact"): models.ContactSpec().model_dump(mode="json"),
-               ("preference", "queries"): models.QuerySpec().model_dump(mode="json")}
+               ("preference", "queries"): models.QuerySpec().model_dump(mode="json"), ("sim", "warp_device"): "auto"}
 
 
 # Deliberate default changes since the snapshot (issue 14: plane.toml, which every task extends, sized for a
