@@ -103,12 +103,20 @@ class MujocoBackend(BackendCore):
         if not len(rows):
             return
         self._randomize_model(rows)
-        self.batch.reset(rows, stage=_NONE)  # state written before a reset would be discarded
+        self._clear(rows)
         self._spawn(rows)
-        self.batch.forward(rows)
-        self._warn_seen[rows] = self._warning_counts()[rows]
+        self._settle(rows)
         self._read(rows)
         self._start_episodes(rows)
+
+    def _clear(self, rows: np.ndarray) -> None:
+        """Fresh simulator state for ``rows``, before the spawn is written."""
+        self.batch.reset(rows, stage=_NONE)  # state written before a reset would be discarded
+
+    def _settle(self, rows: np.ndarray) -> None:
+        """The derived quantities of the spawned ``rows`` (positions, sensors), and their warning counts."""
+        self.batch.forward(rows)
+        self._warn_seen[rows] = self._warning_counts()[rows]
 
     def step(self, actions: torch.Tensor) -> StepResult:
         self._begin_step(actions)

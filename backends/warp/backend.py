@@ -22,8 +22,6 @@ from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
-import torch
-from lapp_backends.base import StepResult
 from lapp_backends.mujoco.backend import MujocoBackend
 from lapp_backends.robots import resolve_robot
 from lapp_backends.warp.support import check_supported
@@ -116,34 +114,27 @@ class WarpBackend(MujocoBackend):
             self._quietly(stage, m, d)
 
     # ------------------------------------------------------------------ protocol
-    def reset(self, ids: torch.Tensor | np.ndarray | None = None) -> None:
-        rows = self._rows(ids)
-        if not len(rows):
-            return
+    def _clear(self, rows: np.ndarray) -> None:
         mask = np.zeros(self.num_envs, dtype=bool)
         mask[rows] = True
         self._reset_mask.assign(mask)
         self._pull_from_device()
         self._quietly(self._mjw.reset_data, self.wmodel, self.wdata, self._reset_mask)
         self._pull_from_device()
-        self._spawn(rows)
+
+    def _settle(self, rows: np.ndarray) -> None:
         self._push_to_device()
         self._quietly(self._mjw.forward, self.wmodel, self.wdata)
         self._pull_from_device()
-        self._read(rows)
-        self._start_episodes(rows)
 
-    def step(self, actions: torch.Tensor) -> StepResult:
-        self._begin_step(actions)
-        self._ctrl[:] = self._target
-        self._push()
+    def _advance(self) -> np.ndarray:
+        """``decimation`` warp steps from the written host state; warp flags no envs (NaNs: ``_exploded``)."""
         self._push_to_device()
         for _ in range(self.decimation):
             self._quietly(self._mjw.step, self.wmodel, self.wdata)
         self._current_stages()
         self._pull_from_device()
-        self._read(slice(None))
-        return self._finish_step(self._exploded())
+        return np.zeros(self.num_envs, dtype=bool)
 
     def close(self) -> None:
         self.wdata = self.wmodel = None  # type: ignore[assignment]
