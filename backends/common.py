@@ -12,14 +12,14 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Collection
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from lapp_backends.base import StepResult
 from lapp_backends.robots import default_joint_angles
-from lapp_backends.rotations import flip_rpy, from_pitch, gravity_in_body, rotate_inverse, rpy
+from lapp_backends.rotations import flip_rpy, from_pitch, gravity_in_body, rotate, rotate_inverse, rpy
 
 from lapp_cli.spec.models import TERMINATION_READS
 
@@ -101,6 +101,8 @@ def terminated(termination: TerminationSpec, state: dict[str, Tensor]) -> Tensor
         out |= state["base_rpy"][:, 1].abs() > termination.max_pitch
     if termination.min_base_height is not None and "min_base_height" in have:
         out |= state["base_height"][:, 0] < termination.min_base_height
+    if termination.min_object_height is not None and "min_object_height" in have:
+        out |= state["object_pos"][:, 2] < termination.min_object_height
     return out
 
 
@@ -253,13 +255,44 @@ class RawReadout:
 
 @dataclass
 class JointReadout:
-    """What a backend reads for a robot of the articulated fill (a fixed base): joints, sites and entities."""
+    """What a backend reads for a robot of the articulated fill (a fixed base): joints, the points its
+    entries name and its free objects."""
 
     q: np.ndarray  # (n, joints)
     qd: np.ndarray  # (n, joints)
     torques: np.ndarray  # (n, joints)
     sites: dict[str, np.ndarray]  # site name -> (n, 3) world position
     entities: dict[str, np.ndarray]  # entity name -> (n, 3) world position
+    bodies: dict[str, np.ndarray] = field(default_factory=dict)  # body name -> (n, 3) world position
+    free: dict[str, np.ndarray] = field(default_factory=dict)  # free body -> (n, 13): pos, quat, world linear
+    # velocity, body angular velocity (a free joint's qpos and qvel)
+
+    def point(self, name: str) -> np.ndarray:
+        """World position (n, 3) of an entity, a site or a body, by name."""
+        for table in (self.entities, self.sites, self.bodies):
+            if name in table:
+                return table[name]
+        raise KeyError(name)
+
+    def points(self, names: str) -> np.ndarray:
+        """(n, k, 3) of the comma-separated ``names``."""
+        return np.stack([self.point(n) for n in names.split(",")], axis=1)
+
+
+def object_entry(source: str, target: str, raw: JointReadout) -> np.ndarray:
+    """An articulated-fill entry that reads points or free bodies (see ``lapp_cli.state.SOURCES``)."""
+    if source in ("site_pos", "entity_pos", "position"):
+        return raw.points(target)
+    if source == "site_to_entity":  # target = "site>entity": the vector from the site to the entity
+        site, _, entity = target.partition(">")
+        return raw.entities[entity] - raw.sites[site]
+    if source == "distance":  # target = "a,b>c"
+        starts, _, end = target.partition(">")
+        return np.linalg.norm(raw.points(starts) - raw.point(end)[:, None, :], axis=-1)
+    free = raw.free[target]
+    quat = free[:, 3:7]
+    return {"body_quat": lambda: quat, "body_rpy": lambda: rpy(quat), "body_lin_vel": lambda: free[:, 7:10],
+            "body_ang_vel": lambda: rotate(quat, free[:, 10:13])}[source]()
 
 
 class BackendCore:
@@ -291,6 +324,7 @@ class BackendCore:
         self.sim, self.robot = sim, robot
         self.family = schema_for(sim.robot)
         self._kept = self.family.closure(reads)
+        self._reads_all = reads is None  # a backend may then drop entries its scene cannot fill
         self.terrain = build_terrain(sim.terrain, seed=sim.seed)
         self.num_envs = sim.num_envs
         self.num_actions = len(robot.joint_names)
@@ -417,14 +451,9 @@ class BackendCore:
             if src == "step":  # actions, last_actions, joint_acc, time: the step bookkeeping keeps them
                 continue
             value = self._joint_entry(src, raw.q, raw.qd, raw.torques)
-            if value is None and src == "site_pos":
-                value = raw.sites[var.target]
-            elif value is None and src == "entity_pos":
-                value = raw.entities[var.target]
-            elif value is None:  # site_to_entity, target = "site>entity": the vector from the site to the entity
-                site, _, entity = var.target.partition(">")
-                value = raw.entities[entity] - raw.sites[site]
-            s[name][rows] = value
+            if value is None:
+                value = object_entry(src, var.target, raw)
+            s[name][rows] = value.reshape(s[name][rows].shape)
 
     def _fill(self, rows: np.ndarray | slice, raw: RawReadout) -> None:
         """The legged fill: the instantaneous entries of the state for ``rows`` from the simulator's raw

@@ -9,8 +9,12 @@ chunk starts from a copy of the backend's current simulation state, so both simu
 the same poses (a fallen robot costs more contacts than a standing one) under the same machine load.
 
     .venv/bin/python benchmarks/bench_env.py [--envs 64 256 1024] [--chunks 20] [--chunk-steps 5]
+        [--hands-envs 64 256]
 
-Goal: ratio >= 0.8 at 256 envs and above.
+The same comparison runs on tasks/hand_over.toml (two Shadow Hands and a ball, the manipulation family:
+46 actuators, the state's fingertip and object entries, the appendix's three reward terms).
+
+Goal: ratio >= 0.8 at 256 envs and above, on both.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from lapp_cli.env import TaskEnv
 from lapp_cli.spec import load_task
 
 PLANE = Path(__file__).resolve().parents[1] / "tasks" / "plane.toml"
+HANDS = PLANE.with_name("hand_over.toml")
 
 ACTION_STD = 0.5  # policy-like jitter: targets within ~0.1 rad of the default pose
 STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)  # as the backend ends its steps
@@ -53,8 +58,8 @@ def env_chunk(env: TaskEnv, actions: torch.Tensor) -> float:
     return time.perf_counter() - start
 
 
-def measure(num_envs: int, chunks: int, chunk_steps: int) -> dict[str, float]:
-    env = TaskEnv(load_task(PLANE, [f"sim.num_envs={num_envs}"]))
+def measure(num_envs: int, chunks: int, chunk_steps: int, task: Path = PLANE) -> dict[str, float]:
+    env = TaskEnv(load_task(task, [f"sim.num_envs={num_envs}"]))
     backend = env.backend
     assert isinstance(backend, MujocoBackend)
     raw = mj_batch.Batch(backend.model, num_envs, nthread=backend.nthread, persistent=True)
@@ -79,18 +84,23 @@ def main() -> None:
     parser.add_argument("--chunk-steps", type=int, default=5, help="policy steps per chunk")
     parser.add_argument("--pybullet-envs", type=int, nargs="+", default=[64, 256])
     parser.add_argument("--no-pybullet", action="store_true", help="MuJoCo only")
+    parser.add_argument("--hands-envs", type=int, nargs="*", default=[64, 256],
+                        help="envs of the Shadow Hands rows (none: skip them)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    rows = {n: measure(n, args.chunks, args.chunk_steps) for n in args.envs}
-    print(f"{'envs':>6} {'raw policy steps/s':>19} {'env steps/s':>16} {'ratio':>6} {'raw physics/s':>14}")
-    for n, m in rows.items():
-        print(f"{n:>6} {m['raw_policy_steps_s']:>19.0f} {m['env_policy_steps_s']:>16.0f} {m['ratio']:>6.2f} "
-              f"{m['raw_physics_steps_s']:>14.0f}")
     metrics: dict[str, float] = {}
-    for n, m in rows.items():
-        for key in ("raw_policy_steps_s", "env_policy_steps_s", "ratio"):
-            metrics[f"{key}_{n}"] = round(m[key], 3 if key == "ratio" else 1)
-    metrics["nthread"] = next(iter(rows.values()))["nthread"]
+    for task, sizes, prefix in ((PLANE, args.envs, ""), (HANDS, args.hands_envs, "hands_")):
+        rows = {n: measure(n, args.chunks, args.chunk_steps, task) for n in sizes}
+        if not rows:
+            continue
+        print(f"\n{task.stem}\n{'envs':>6} {'raw policy steps/s':>19} {'env steps/s':>16} {'ratio':>6} "
+              f"{'raw physics/s':>14}")
+        for n, m in rows.items():
+            print(f"{n:>6} {m['raw_policy_steps_s']:>19.0f} {m['env_policy_steps_s']:>16.0f} {m['ratio']:>6.2f} "
+                  f"{m['raw_physics_steps_s']:>14.0f}")
+            for key in ("raw_policy_steps_s", "env_policy_steps_s", "ratio"):
+                metrics[f"{prefix}{key}_{n}"] = round(m[key], 3 if key == "ratio" else 1)
+        metrics["nthread"] = next(iter(rows.values()))["nthread"]
     if not args.no_pybullet:  # the second backend beside MuJoCo, full TaskEnv step on both, same run
         from bench_pybullet import backends_side_by_side
 

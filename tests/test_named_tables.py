@@ -40,7 +40,8 @@ ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("
                ("train", "init_from"): None,
                ("train", "init_critic"): False,
                ("sim", "contact"): models.ContactSpec().model_dump(mode="json"),
-               ("preference", "queries"): models.QuerySpec().model_dump(mode="json"), ("sim", "warp_device"): "auto"}
+               ("preference", "queries"): models.QuerySpec().model_dump(mode="json"), ("sim", "warp_device"): "auto",
+               ("sim", "objects"): {}, ("sim", "parts"): {}}  # the scene of the manipulation tasks (issue 19)
 
 
 # Deliberate default changes since the snapshot (issue 14: plane.toml, which every task extends, sized for a
@@ -88,6 +89,7 @@ def consumer_view(spec: TaskSpec) -> dict[str, typing.Any]:
     rest["task"].pop("replace"), rest["task"].pop("extends"), rest.pop("observation"), rest.pop("eval")
     assert rest["task"].pop("plugins") == []  # a field added after the snapshot; no shipped task uses it
     assert rest["sim"].pop("entities") == {}  # added later too: the legged family has no scene entities
+    assert rest["sim"]["termination"].pop("min_object_height") is None  # added with the manipulation tasks
     for (section, key), default in ADDED_LATER.items():  # fields added after the snapshot, at their defaults
         assert rest[section].pop(key) == default, (section, key)
     # added later too, and made plane's default (issue 14); the jump family keeps its penalties whole

@@ -14,6 +14,8 @@ from lapp_cli.rewards import REWARD_TERMS
 from lapp_cli.state import schema_for
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
+HANDS_STATE = schema_for("shadow_hands")  # the bimanual family's, as the two Shadow Hands have it
+STATE = {**HANDS_STATE, **GO2_STATE}  # the legged entries where both families have a name
 
 N = 64
 
@@ -21,7 +23,7 @@ N = 64
 def random_state(seed: int = 0) -> dict[str, np.ndarray]:
     """Every state variable filled with values that exercise both sides of each term's conditions."""
     rng = np.random.default_rng(seed)
-    s = {name: rng.normal(size=(N, *v.shape)).astype(np.float32) for name, v in GO2_STATE.items()}
+    s = {name: rng.normal(size=(N, *v.shape)).astype(np.float32) for name, v in STATE.items()}
     for name in ("feet_contacts", "feet_touchdown", "base_contact"):
         s[name] = (rng.random(s[name].shape) < 0.5).astype(np.float32)
     s["collisions"] = rng.integers(0, 5, size=(N, 1)).astype(np.float32)
@@ -133,6 +135,22 @@ FORMULAS = {
                     lambda s: ((s["base_pitch_unwrapped"][:, 0] <= -0.8) & (s["projected_gravity"][:, 2] < 0.0)
                                & (s["feet_contacts"].sum(1) >= 2))),
     "gravity_rotation": ({}, expected_gravity_rotation),
+    # the manipulation tasks' (the appendix's Hand Over, Swing Cup and Kettle rewards)
+    "goal_proximity": ({"scale": 3.0}, lambda s: np.exp(-3.0 * s["object_goal_distance"][:, 0])),
+    "catch_as_written": ({"weight": 2.0, "temperature": 4.0}, lambda s: np.exp(
+        -2.0 * np.linalg.norm(s["goal_pos"] - s["object_lin_vel"], axis=1) / 4.0)),
+    "fingertip_touch_penalty": ({"threshold": 0.5, "penalty_weight": 2.0}, lambda s: np.exp(
+        -30.0 * np.linalg.norm(s["goal_pos"] - s["object_lin_vel"], axis=1) / 0.5) * 0.5 / (1.0 + np.exp(
+            -2.0 * ((s["right_tips_to_object"] < 0.5).sum(1) + (s["left_tips_to_object"] < 0.5).sum(1))))),
+    "handle_grasp": ({"temperature": 0.5}, lambda s: np.exp(-0.5 * s["right_palm_to_right_handle"][:, 0])
+                     + np.exp(-0.5 * s["left_palm_to_left_handle"][:, 0]) - 1.0),
+    "cup_orientation_gap": ({"goal_yaw": 0.7}, lambda s: 1.0 - (
+        s["object_quat"] @ np.array([math.cos(0.35), 0.0, 0.0, math.sin(0.35)])) ** 2),
+    "object_speed": ({}, lambda s: np.linalg.norm(s["object_lin_vel"], axis=1)),
+    "spout_proximity": ({"temperature": 2.0}, lambda s: np.exp(-s["spout_to_container"][:, 0] / 2.0)),
+    "kettle_grip": ({"temperature": 2.0}, lambda s: np.exp(-s["left_forefinger_to_handle"][:, 0] / 2.0)),
+    "container_grip": ({"temperature": 2.0}, lambda s: np.exp(-s["right_forefinger_to_container"][:, 0] / 2.0)),
+    "spout_over_container": ({"threshold": 0.0}, lambda s: (s["spout_to_container"][:, 0] < 0.0).astype(float)),
 }
 
 
@@ -152,7 +170,7 @@ def test_term_matches_formula(name):
 def test_requires_name_state_variables():
     for name, entry in REWARD_TERMS.items():
         assert entry.requires, name
-        assert set(entry.requires) <= set(GO2_STATE), name
+        assert set(entry.requires) <= set(GO2_STATE) or set(entry.requires) <= set(HANDS_STATE), name
         assert entry.doc, name
 
 

@@ -43,10 +43,16 @@ def available_cores() -> int:
 
 
 class MujocoBackend(BackendCore):
-    """The legged family's MuJoCo backend; a robot given as an MJCF file gets ``ArticulatedBackend`` instead."""
+    """The legged family's MuJoCo backend; a robot given as an MJCF file gets ``ArticulatedBackend`` instead, one
+    of packaged parts (the Shadow Hands) ``PartsBackend``."""
 
     def __new__(cls, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> MujocoBackend:
-        if cls is MujocoBackend and resolve_robot(sim.robot).mjcf is not None:
+        robot = resolve_robot(sim.robot) if cls is MujocoBackend else None
+        if robot is not None and robot.parts:
+            from lapp_backends.mujoco.parts import PartsBackend
+
+            return super().__new__(PartsBackend)
+        if robot is not None and robot.mjcf is not None:
             from lapp_backends.mujoco.articulated import ArticulatedBackend
 
             return super().__new__(ArticulatedBackend)

@@ -26,7 +26,8 @@ def check_supported(sim: SimSpec, file: str | None = None) -> None:
         robot = load_robot(sim.robot)
         if robot.mjcf is not None or robot.family != "legged":
             raise SpecError(file, "sim.robot", f"robot {robot.name!r} is not supported on pybullet: it builds "
-                            "legged robots from their bodies; a robot given as robot.mjcf runs on mujoco")
+                            "legged robots from their bodies; a robot given as robot.mjcf or [[part]] tables runs "
+                            "on mujoco")
 
 
 __all__ = ["SUPPORTED_TERRAINS", "check_supported"]

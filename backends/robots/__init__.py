@@ -6,7 +6,8 @@ Conventions: SI units, radians, positions relative to the parent body, quaternio
 Every robot belongs to a family (``[robot] family``, "legged" when not given) whose state schema is the
 file ``<family>.family.toml`` next to the robot description, else the built-in one here.  A robot may
 instead give its bodies as a MuJoCo model (``mjcf = "arm.xml"``, next to it) and list the joints lapp
-actuates as ``[[joint]]`` tables; only the MuJoCo backend builds such a robot.
+actuates as ``[[joint]]`` tables, or compose copies of a packaged model as ``[[part]]`` tables (``[model]``
+names the package folder; the Shadow Hands); only the MuJoCo backend builds such robots.
 """
 
 from __future__ import annotations
@@ -51,13 +52,39 @@ class Geom:
 @dataclass(frozen=True)
 class Joint:
     name: str
-    type: str  # "free" | "hinge"
+    type: str  # "free" | "hinge" | "slide"
     axis: Vec3 = (0.0, 0.0, 1.0)
     range: tuple[float, float] | None = None
     torque_limit: float | None = None
     damping: float = 0.0
     armature: float = 0.0
     frictionloss: float = 0.0
+
+
+@dataclass(frozen=True)
+class PartModel:
+    """A MuJoCo model shipped inside an installed Python package, copied once per ``[[part]]``."""
+
+    package: str  # import name, located without importing it
+    folder: str  # inside the package: robot.xml, shared.xml, shared_asset.xml
+    root: str  # the body each copy is attached by
+    strip: str = ""  # name prefix of the packaged model, dropped from every name
+
+
+@dataclass(frozen=True)
+class Part:
+    name: str  # prefix of every name of this copy: "right/FFJ3"
+    pos: Vec3
+    euler: Vec3  # extra rotation of the copy, rad (x y z, intrinsic), over the packaged root's own
+
+
+@dataclass(frozen=True)
+class Mount:
+    """Slide joints lapp adds above each part's root (its own position actuators drive them)."""
+
+    axes: tuple[str, ...]  # of "x", "y", "z", world axes
+    range: tuple[float, float]  # m from the part's pose
+    torque_limit: float  # N
 
 
 @dataclass(frozen=True)
@@ -93,11 +120,14 @@ class Robot:
     mjcf: Path | None = None  # the bodies as a MuJoCo model file instead of ``bodies``
     joints: tuple[Joint, ...] = ()  # with ``mjcf``: the joints lapp actuates, in action order
     joint_groups: dict[str, tuple[str, ...]] = field(default_factory=dict)  # names a task may set a pose by
+    model: PartModel | None = None  # with ``parts``: the packaged model each part copies
+    parts: tuple[Part, ...] = ()
+    mount: Mount | None = None
     source: Path = field(default=Path(), compare=False)
 
     @property
     def actuated_joints(self) -> tuple[Joint, ...]:
-        if self.mjcf is not None:
+        if self.mjcf is not None or self.parts:
             return self.joints
         return tuple(b.joint for b in self.bodies if b.joint is not None and b.joint.type == "hinge")
 
@@ -180,6 +210,8 @@ def load_robot(name_or_path: str | Path = "go2") -> Robot:
     head = data["robot"]
     if "mjcf" in head:
         return _mjcf_robot(path, head, data)
+    if "part" in data:
+        return _parts_robot(path, head, data)
     contacts = {kind: _contact(table) for kind, table in data["contact"].items()}
     bodies = []
     seen = {"world"}
@@ -257,6 +289,43 @@ def _mjcf_robot(path: Path, head: dict[str, Any], data: dict[str, Any]) -> Robot
     return _check_joints(robot, path)
 
 
+def _parts_robot(path: Path, head: dict[str, Any], data: dict[str, Any]) -> Robot:
+    """Copies of a packaged model (``[[part]]``), each with the ``[[joint]]`` list and a sliding ``[mount]``.
+    Joint names are ``PART/NAME`` (``PART/mount_x`` for the mounts); the action order is every part's
+    joints, part by part, then every part's mount axes."""
+    try:
+        m = data["model"]
+        model = PartModel(str(m["package"]), str(m["folder"]), str(m["root"]), str(m.get("strip", "")))
+        parts = tuple(Part(str(p["name"]), _tuple(p.get("pos", (0, 0, 0)), 3, "pos"),
+                           _tuple(p.get("euler", (0, 0, 0)), 3, "euler")) for p in data["part"])
+        mount = None
+        if "mount" in data:
+            t = data["mount"]
+            mount = Mount(tuple(str(a) for a in t["axes"]), _tuple(t["range"], 2, "range"),
+                          float(t["torque_limit"]))
+        own = [(str(j["name"]), _tuple(j["range"], 2, "range")) for j in data["joint"]]
+    except KeyError as exc:
+        raise ValueError(f"{path.name}: a robot of [[part]] tables needs [model] package/folder/root, each part's "
+                         f"name and [[joint]] name/range (missing {exc.args[0]!r})") from None
+    if mount is not None and not set(mount.axes) <= {"x", "y", "z"}:
+        raise ValueError(f"{path.name}: mount.axes are of x, y, z, not {list(mount.axes)}")
+    joints = [Joint(f"{p.name}/{name}", "hinge", range=rng) for p in parts for name, rng in own]
+    if mount is not None:
+        axis = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+        joints += [Joint(f"{p.name}/mount_{a}", "slide", axis=axis[a], range=mount.range,
+                         torque_limit=mount.torque_limit) for p in parts for a in mount.axes]
+    given = {str(k): float(v) for k, v in head.get("default_joint_pos", {}).items()}
+    default = {j.name: given.get(j.name, given.get(j.name.partition("/")[2],
+                                                   min(max(0.0, j.range[0]), j.range[1])))  # type: ignore[index]
+               for j in joints}
+    groups = {g: tuple(f"{p.name}/{j}" for p in parts for j in names)
+              for g, names in head.get("joint_groups", {}).items()}
+    robot = Robot(name=str(head["name"]), base="world", family=str(head.get("family", "legged")),
+                  default_joint_pos=default, joints=tuple(joints), joint_groups=groups, model=model, parts=parts,
+                  mount=mount, source=path)
+    return _check_joints(robot, path)
+
+
 @functools.lru_cache(maxsize=32)
 def resolve_robot(name: str) -> Robot:
     """A ``[sim] robot`` value: a built-in name, a path to a robot file, or ``menagerie:<name>``; read once
@@ -286,5 +355,6 @@ def family_of(robot: Robot) -> Any:  # lapp_cli.state.Family
     return load_family(family_file(robot), robot.groups)
 
 
-__all__ = ["Body", "ContactParams", "Geom", "Joint", "Robot", "family_file", "family_of", "load_robot",
+__all__ = ["Body", "ContactParams", "Geom", "Joint", "Mount", "Part", "PartModel", "Robot", "family_file", "family_of",
+           "load_robot",
            "resolve_robot"]

@@ -35,7 +35,8 @@ def check_supported(sim: SimSpec, file: str | None = None) -> None:
         robot = load_robot(sim.robot)
         if robot.mjcf is not None or robot.family != "legged":
             raise SpecError(file, "sim.robot", f"robot {robot.name!r} is not supported on warp yet: it steps the "
-                            "legged family's compiled models; a robot given as robot.mjcf runs on mujoco")
+                            "legged family's compiled models; a robot given as robot.mjcf or [[part]] tables runs "
+                            "on mujoco")
 
 
 __all__ = ["INSTALL", "SUPPORTED_TERRAINS", "check_supported"]

@@ -34,9 +34,16 @@ SOURCES = {
     "site_pos": "world position of the MJCF site named by target",
     "entity_pos": "world position of the family entity named by target",
     "site_to_entity": "vector from a site to an entity, target = \"site>entity\"",
+    "position": "world position of each point of target (\"a\" or \"a,b,c\"): a site, a body or an entity",
+    "distance": "distance from each point before '>' to the one after, target = \"a,b>c\"",
+    "body_quat": "orientation (w x y z) of the free body named by target",
+    "body_rpy": "roll, pitch, yaw (ZYX Euler) of the free body named by target",
+    "body_lin_vel": "world linear velocity of the free body named by target",
+    "body_ang_vel": "world angular velocity of the free body named by target",
     "step": "kept by the step bookkeeping; the entry's name says which (actions, last_actions, joint_acc, time)",
 }
 STEP_ENTRIES = ("actions", "last_actions", "joint_acc", "time")
+JOINT_SOURCES = ("joint_pos", "joint_vel", "joint_pos_rel", "torques", "joint_limit_violation")
 
 
 @dataclass(frozen=True)
@@ -183,8 +190,11 @@ def _check_source(var: StateVar, entities: Mapping[str, Entity], path: Path) -> 
     if var.source == "step" and var.name not in STEP_ENTRIES:
         raise FamilyFileError(f"{where}: 'step' entries are named {', '.join(STEP_ENTRIES)}")
     wanted = {"entity_pos": [var.target], "site_to_entity": var.target.split(">")[1:]}.get(var.source, [])
-    if var.source in ("site_pos", "entity_pos", "site_to_entity") and not var.target:
+    if var.source not in ("step", *JOINT_SOURCES) and not var.target:
         raise FamilyFileError(f"{where}: {var.source!r} needs a target")
+    if var.source == "distance" and (var.target.count(">") != 1 or not all(var.target.split(">"))):
+        raise FamilyFileError(f"{where}: a distance's target is \"a,b>c\" (points, '>', one point), not "
+                              f"{var.target!r}")
     for entity in wanted:
         if entity not in entities:
             raise FamilyFileError(f"{where}: no entity {entity!r} (entities: {', '.join(entities) or 'none'})")

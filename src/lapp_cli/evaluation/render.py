@@ -69,9 +69,17 @@ class TrackingRenderer:
                               f"{os.environ.get('MUJOCO_GL', 'unset')}): {exc}. Install EGL ({EGL_PACKAGES}) "
                               f"and set MUJOCO_GL=egl, or OSMesa ({OSMESA_PACKAGES}) and MUJOCO_GL=osmesa") from exc
         self.camera = mujoco.MjvCamera()
-        self.camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
-        self.camera.trackbodyid = model.body(backend.robot.base).id
         self.camera.distance, self.camera.azimuth, self.camera.elevation = distance, azimuth, elevation
+        self._legged = bool(backend.robot.feet)
+        if self._legged:
+            self.camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+            self.camera.trackbodyid = model.body(backend.robot.base).id
+        else:  # a fixed scene (the hands and their objects): a still camera on the middle of its bodies
+            data = mujoco.MjData(model)
+            mujoco.mj_forward(model, data)
+            self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+            self.camera.lookat[:] = data.xpos[1:].mean(axis=0)
+            self.camera.distance, self.camera.elevation = 1.2, -25.0
         self._feet = {model.geom(f).id: i for i, f in enumerate(backend.robot.feet)}
         self._model = model
         self._env = 0
@@ -84,6 +92,8 @@ class TrackingRenderer:
     def _decorate(self, scene: Any, data: Any) -> None:
         import mujoco
 
+        if not self._legged:  # the scene keeps its own colours and floor
+            return
         contacts = np.asarray(self.backend.state["feet_contacts"][self._env]) > 0.5
         for i in range(scene.ngeom):
             g = scene.geoms[i]
@@ -113,9 +123,10 @@ def _display_model(backend: Any, width: int, height: int) -> Any:
     model.vis.global_.offheight = max(height, model.vis.global_.offheight)
     model.vis.headlight.ambient[:] = 0.45
     model.vis.headlight.diffuse[:] = 0.55
-    ground = model.geom_bodyid == 0
-    model.geom_rgba[ground] = GROUND_RGBA
-    model.geom_rgba[~ground] = ROBOT_RGBA
+    if backend.robot.feet:  # a legged robot on terrain: one colour for the ground, one for the robot
+        ground = model.geom_bodyid == 0
+        model.geom_rgba[ground] = GROUND_RGBA
+        model.geom_rgba[~ground] = ROBOT_RGBA
     return model
 
 

@@ -6,6 +6,7 @@ Installed packages add metrics through the ``lapp.metrics`` entry-point group (s
 """
 
 from lapp_cli.metrics import library as _library  # noqa: F401  (registers the metrics)
+from lapp_cli.metrics import manipulation as _manipulation  # noqa: F401  (the hands tasks' metrics)
 from lapp_cli.metrics.registry import METRICS
 
 METRICS.accept_plugins("lapp.metrics")

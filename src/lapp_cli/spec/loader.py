@@ -476,6 +476,15 @@ def _robot_family(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] 
         if name not in schema.entities:
             problems.append((("sim", "entities", name), f"the {schema.name} family has no entity {name!r} "
                              f"(entities: {', '.join(schema.entities) or 'none'})"))
+    built = robot.mjcf is not None or bool(robot.parts)  # the robots whose scene takes objects
+    for name in sim.objects if not built else ():
+        problems.append((("sim", "objects", name), f"robot {robot.name!r} is built from its description: objects "
+                         "go into the scene of a robot given as robot.mjcf or [[part]] tables"))
+    parts = [p.name for p in robot.parts]
+    for name in sim.parts:
+        if name not in parts:
+            problems.append((("sim", "parts", name), f"robot {robot.name!r} has no part {name!r} (parts: "
+                             f"{', '.join(parts) or 'none'})"))
     if schema.base == "fixed":  # the switches (their parameters alone switch nothing on)
         for name in ("friction", "restitution", "added_mass", "mass_scale", "push_interval_s", "air_start_fraction"):
             if getattr(sim.randomization, name) not in (None, 0.0):
@@ -495,6 +504,28 @@ def _unread(loc: Loc, what: str, requires: tuple[str, ...], schema: Family | Non
     if not missing:
         return []
     return [(loc, f"{what} reads {', '.join(missing)}, which the {schema.name} family's state does not have")]  # type: ignore[union-attr]
+
+
+FREE_SOURCES = ("body_quat", "body_rpy", "body_lin_vel", "body_ang_vel")
+
+
+def _scene_problems(loc: Loc, var: Any, spec: TaskSpec) -> list[tuple[Loc, str]]:
+    """A state entry that reads a task's object (``OBJECT:SITE``, or a free object's pose) the task's
+    ``sim.objects`` do not have: found here, before a backend is built."""
+    objects = spec.sim.objects
+    names = [n for n in var.target.replace(">", ",").split(",") if ":" in n] if var.target else []
+    wanted = [(n.partition(":")[0], n.partition(":")[2]) for n in names]
+    if var.source in FREE_SOURCES:
+        wanted.append((var.target, ""))
+    out = []
+    for obj, site in wanted:
+        if obj not in objects:
+            out.append(f"sim.objects has no {obj!r} (objects: {', '.join(objects) or 'none'})")
+        elif site and site != "center" and site not in objects[obj].sites:
+            out.append(f"sim.objects.{obj} has no site {site!r} (sites: {', '.join(objects[obj].sites) or 'none'})")
+        elif not site and objects[obj].fixed:
+            out.append(f"sim.objects.{obj} is fixed; {var.source} reads a free object")
+    return [(loc, f"{var.name} reads {'; '.join(out)}")] if out else []
 
 
 def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | None = None) -> None:
@@ -539,6 +570,8 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
         except ValueError as exc:
             problems.append((("reward", name), str(exc)))
         problems += _unread(("reward", name), f"reward term {name!r}", REWARD_TERMS.get(name).requires, schema)
+        problems += [p for n in REWARD_TERMS.get(name).requires if n in known_state
+                     for p in _scene_problems(("reward", name), known_state[n], spec)]
     state_lists: list[tuple[Loc, str]] = [(("observation", "policy", t.name), t.name)
                                           for t in spec.observation.policy]
     state_lists += [(("observation", "critic", t.name), t.name) for t in spec.observation.critic or []]
@@ -549,6 +582,9 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
         if name not in known_state:
             family = f" for the {schema.name} family" if schema is not None else ""
             problems.append((loc, f"unknown state variable {name!r}{family}{close_match(name, known_state)}"))
+    for loc, name in state_lists if schema is not None else ():
+        if name in known_state:
+            problems += _scene_problems(loc, known_state[name], spec)
     for name, comps in spec.state.predictor_components.items():
         if name not in known_state:
             continue  # reported above
@@ -574,6 +610,8 @@ def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | 
         except ValueError as exc:
             problems.append((loc, str(exc)))
         problems += _unread(loc, f"metric {metric!r}", METRICS.get(metric).requires, schema)
+        problems += [p for n in METRICS.get(metric).requires if n in known_state
+                     for p in _scene_problems(loc, known_state[n], spec)]
     from lapp_cli.prompts import template_name
 
     name = template_name(spec)

@@ -172,7 +172,7 @@ class CommandSpec(Strict):
 
 # the state variable each termination condition reads: a condition applies where the robot's family has it
 TERMINATION_READS = {"base_contact": "base_contact", "max_roll": "base_rpy", "max_pitch": "base_rpy",
-                     "min_base_height": "base_height"}
+                     "min_base_height": "base_height", "min_object_height": "object_pos"}
 
 
 class TerminationSpec(Strict):
@@ -180,6 +180,8 @@ class TerminationSpec(Strict):
     max_roll: float | None = Field(None, gt=0, description="rad; None = no limit")
     max_pitch: float | None = Field(None, gt=0, description="rad; None = no limit")
     min_base_height: float | None = Field(None, description="m above terrain; None = no limit")
+    min_object_height: float | None = Field(None, description="end the episode when the object (a "
+                                            "manipulation task's) falls below this world height, m; None = never")
 
 
 class InitSpec(Strict):
@@ -210,6 +212,37 @@ class EntitySpec(Strict):
     high: tuple[float, float, float] = Field(description="upper corner, m")
 
 
+Vec3 = tuple[float, float, float]
+
+
+class ObjectGeom(Strict):
+    type: Literal["box", "sphere", "capsule", "cylinder", "ellipsoid"] = Field(description="MuJoCo geom type")
+    size: list[float] = Field(min_length=1, max_length=3, description="MuJoCo geom size (half-extents, radius, "
+                              "radius and half-length), m")
+    pos: Vec3 = Field((0.0, 0.0, 0.0), description="position in the object's frame, m")
+    euler: Vec3 = Field((0.0, 0.0, 0.0), description="orientation in the object's frame (x y z), rad")
+    density: float = Field(500.0, gt=0, description="kg/m^3; the mass and inertia follow from the shape")
+    rgba: tuple[float, float, float, float] = Field((0.85, 0.55, 0.25, 1.0), description="colour")
+
+
+class ObjectSpec(Strict):
+    geoms: list[ObjectGeom] = Field(min_length=1, description="the object's shape: one or more geoms")
+    sites: dict[str, Vec3] = Field(default_factory=dict, description="named points on the object (its frame), "
+                                   "read by the state as 'OBJECT:NAME'; 'OBJECT:center' is its origin")
+    pos: Vec3 = Field(description="position of the object at reset (centre of the spawn box), world, m")
+    spread: Vec3 = Field((0.0, 0.0, 0.0), description="half-widths of the spawn box, m")
+    euler: Vec3 = Field((0.0, 0.0, 0.0), description="orientation at reset: a tilt about x then y, then a "
+                        "yaw about the world z, rad")
+    yaw_spread: float = Field(0.0, ge=0, description="reset yaw drawn in +-yaw_spread about euler's, rad")
+    fixed: bool = Field(False, description="welded to the world (a table) instead of free")
+    friction: float = Field(1.0, gt=0, description="sliding friction of its geoms")
+
+
+class PartPose(Strict):
+    pos: Vec3 | None = Field(None, description="where this copy's mount sits, world, m; None = the robot's")
+    euler: Vec3 | None = Field(None, description="its extra rotation (x y z), rad; None = the robot's")
+
+
 class SimSpec(Strict):
     backend: str = Field("mujoco", description="simulator: mujoco, pybullet or an installed lapp.simulators one")
     robot: str = Field("go2", description="robot description: a built-in name (go2), a robot file (my_arm.toml, "
@@ -231,6 +264,11 @@ class SimSpec(Strict):
                              "backend steps on: auto (CUDA when warp sees one), cpu, cuda or cuda:N")
     entities: dict[str, EntitySpec] = Field(default_factory=dict, description="where the robot family's scene "
                                             "entities (goals) are placed at reset, replacing the family's box")
+    objects: dict[str, ObjectSpec] = Field(default_factory=dict, description="rigid objects added to the scene "
+                                           "of a robot built by the MuJoCo backend from a model (robot.mjcf or "
+                                           "[[part]] tables): [sim.objects.NAME]")
+    parts: dict[str, PartPose] = Field(default_factory=dict, description="poses of a robot's [[part]] copies "
+                                       "(the Shadow Hands'), over the robot description's: [sim.parts.NAME]")
 
     @property
     def policy_dt(self) -> float:
