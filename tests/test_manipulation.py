@@ -206,3 +206,15 @@ def test_the_appendix_terms_rise_toward_their_goals() -> None:
     # for the paper's goal, 0.84 m from the origin, it stays near 0 whatever the ball does
     still = term("catch_as_written", goal_pos=[[0.0, -0.64, 0.54]], object_lin_vel=[[0.0, 0.0, 0.0]])
     assert still[0] < 1e-20
+
+
+@pytest.mark.parametrize("backend", ["pybullet", "warp"])
+def test_other_backends_refuse_the_hands_with_one_line(backend: str, tmp_path: Path) -> None:
+    shutil.copytree(REPO / "prompts", tmp_path / "prompts")
+    text = (REPO / "tasks" / "hand_over.toml").read_text()
+    (tmp_path / "task.toml").write_text(text.replace('backend = "mujoco"', f'backend = "{backend}"'))
+    out = subprocess.run([LAPP, "tasks", "validate", "task.toml"], capture_output=True, text=True, timeout=120,
+                         cwd=tmp_path)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "sim.robot" in lines[0] and "runs on mujoco" in lines[0], lines

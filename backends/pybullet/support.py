@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from lapp_backends.support import check_legged_robot
+
 from lapp_cli.spec import SpecError
 
 if TYPE_CHECKING:
@@ -17,17 +19,7 @@ def check_supported(sim: SimSpec, file: str | None = None) -> None:
     if sim.terrain.type not in SUPPORTED_TERRAINS:
         raise SpecError(file, "sim.terrain.type", f"terrain {sim.terrain.type!r} is not supported on pybullet "
                         f"(supported: {', '.join(SUPPORTED_TERRAINS)})")
-    if sim.robot.startswith("menagerie:"):
-        raise SpecError(file, "sim.robot", f"robot {sim.robot!r} is not supported on pybullet: menagerie models "
-                        "are MJCF files; use a robot description from lapp_backends/robots (e.g. 'go2')")
-    if sim.robot.endswith(".toml"):
-        from lapp_backends.robots import load_robot
-
-        robot = load_robot(sim.robot)
-        if robot.mjcf is not None or robot.family != "legged":
-            raise SpecError(file, "sim.robot", f"robot {robot.name!r} is not supported on pybullet: it builds "
-                            "legged robots from their bodies; a robot given as robot.mjcf or [[part]] tables runs "
-                            "on mujoco")
+    check_legged_robot(sim, file, "pybullet", "it builds legged robots from their bodies")
 
 
 __all__ = ["SUPPORTED_TERRAINS", "check_supported"]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib.util
 from typing import TYPE_CHECKING
 
+from lapp_backends.support import check_legged_robot
+
 from lapp_cli.spec import SpecError
 
 if TYPE_CHECKING:
@@ -26,17 +28,7 @@ def check_supported(sim: SimSpec, file: str | None = None) -> None:
         if getattr(rand, key) is not None:
             raise SpecError(file, f"sim.randomization.{key}", "per-env model randomisation is not supported on "
                             "warp yet (pushes and spawn ranges are); use sim.backend = \"mujoco\"")
-    if sim.robot.startswith("menagerie:"):
-        raise SpecError(file, "sim.robot", f"robot {sim.robot!r} is not supported on warp yet: it steps the "
-                        "legged family's compiled models; menagerie MJCF robots run on mujoco")
-    if sim.robot.endswith(".toml"):
-        from lapp_backends.robots import load_robot
-
-        robot = load_robot(sim.robot)
-        if robot.mjcf is not None or robot.family != "legged":
-            raise SpecError(file, "sim.robot", f"robot {robot.name!r} is not supported on warp yet: it steps the "
-                            "legged family's compiled models; a robot given as robot.mjcf or [[part]] tables runs "
-                            "on mujoco")
+    check_legged_robot(sim, file, "warp yet", "it steps the legged family's compiled models")
 
 
 __all__ = ["INSTALL", "SUPPORTED_TERRAINS", "check_supported"]
