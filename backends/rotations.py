@@ -59,3 +59,29 @@ def from_pitch(pitch: np.ndarray) -> np.ndarray:
     half = 0.5 * pitch
     zeros = np.zeros_like(half)
     return np.stack([np.cos(half), zeros, np.sin(half), zeros], axis=1)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products of quaternions (..., 4): the rotation b, then a."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def euler_quat(euler: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) of intrinsic x-y-z Euler angles (..., 3), as MJCF's ``euler`` reads them."""
+    half = np.asarray(euler, dtype=np.float64) / 2.0
+    c, s, o = np.cos(half), np.sin(half), np.zeros(half.shape[:-1])
+    qx = np.stack([c[..., 0], s[..., 0], o, o], axis=-1)
+    qy = np.stack([c[..., 1], o, s[..., 1], o], axis=-1)
+    qz = np.stack([c[..., 2], o, o, s[..., 2]], axis=-1)
+    return quat_mul(quat_mul(qx, qy), qz)
+
+
+def yaw_then_tilt(euler: np.ndarray) -> np.ndarray:
+    """Quaternions (n, 4) of a tilt about x then y, then a yaw about the world z (``euler`` (n, 3) x y z):
+    how a task's object is placed, so a drawn yaw turns it as it stands."""
+    yaw, tilt = np.zeros_like(euler), euler.copy()
+    yaw[:, 2], tilt[:, 2] = euler[:, 2], 0.0
+    return quat_mul(euler_quat(yaw), euler_quat(tilt))

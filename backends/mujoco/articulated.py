@@ -12,45 +12,34 @@ backend's.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
 import mujoco
 import numpy as np
 from lapp_backends.common import JointReadout
 from lapp_backends.mujoco.backend import MujocoBackend
+from lapp_backends.rotations import euler_quat, yaw_then_tilt
+
+if TYPE_CHECKING:
+    from lapp_cli.spec.models import ObjectSpec
 
 GOAL_RADIUS = 0.02  # m: the drawn size of an entity's marker
 POINT_SOURCES = ("site_pos", "entity_pos", "position", "distance", "site_to_entity")
 FREE_SOURCES = ("body_quat", "body_rpy", "body_lin_vel", "body_ang_vel")
 
 
-def _euler_quat(euler: tuple[float, float, float] | np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) of intrinsic x-y-z Euler angles (..., 3), as MJCF's ``euler`` reads them."""
-    e = np.asarray(euler, dtype=np.float64)
-    half = e / 2.0
-    c, s = np.cos(half), np.sin(half)
-    qx = np.stack([c[..., 0], s[..., 0], 0 * c[..., 0], 0 * c[..., 0]], axis=-1)
-    qy = np.stack([c[..., 1], 0 * c[..., 1], s[..., 1], 0 * c[..., 1]], axis=-1)
-    qz = np.stack([c[..., 2], 0 * c[..., 2], 0 * c[..., 2], s[..., 2]], axis=-1)
-    return _qmul(_qmul(qx, qy), qz)
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
-
-
-def add_objects(spec: mujoco.MjSpec, objects: dict) -> None:  # dict[str, ObjectSpec]
+def add_objects(spec: mujoco.MjSpec, objects: Mapping[str, ObjectSpec]) -> None:
     """The task's objects as bodies of the world: each with a free joint unless fixed, its geoms (colliding
     with the robot, the floor and each other) and its sites, ``NAME:center`` at its origin."""
     for name, obj in objects.items():
-        body = spec.worldbody.add_body(name=name, pos=list(obj.pos), quat=list(_yaw_first(np.array([obj.euler]))[0]))
+        body = spec.worldbody.add_body(name=name, pos=list(obj.pos), quat=list(yaw_then_tilt(np.array([obj.euler]))[0]))
         if not obj.fixed:
             body.add_freejoint(name=f"{name}:free")
         for i, g in enumerate(obj.geoms):
             size = [*g.size, *[0.0] * (3 - len(g.size))]
             body.add_geom(name=f"{name}:geom{i}", type=getattr(mujoco.mjtGeom, f"mjGEOM_{g.type.upper()}"),
-                          size=size, pos=list(g.pos), quat=list(_euler_quat(g.euler)), density=g.density,
+                          size=size, pos=list(g.pos), quat=list(euler_quat(g.euler)), density=g.density,
                           rgba=list(g.rgba), friction=[obj.friction, 0.005, 0.0001], contype=1, conaffinity=1,
                           condim=4)
         for site, pos in {"center": (0.0, 0.0, 0.0), **obj.sites}.items():
@@ -175,7 +164,7 @@ class ArticulatedBackend(MujocoBackend):
             euler = np.tile(np.asarray(obj.euler, dtype=np.float64), (len(rows), 1))
             euler[:, 2] += self._streams.uniform(rows, -obj.yaw_spread, obj.yaw_spread, 1)[:, 0]
             self._qpos[rows, qadr:qadr + 3] = pos
-            self._qpos[rows, qadr + 3:qadr + 7] = _yaw_first(euler)
+            self._qpos[rows, qadr + 3:qadr + 7] = yaw_then_tilt(euler)
         for name, pos in self._draw_entities(rows).items():
             self._mocap_pos[rows, self._mocap[name]] = pos
         self._ctrl[rows] = self.default_joint_pos
@@ -195,12 +184,3 @@ class ArticulatedBackend(MujocoBackend):
         return (f"{type(self).__name__}(robot={self.robot.name!r}, family={self.family.name!r}, "
                 f"num_envs={self.num_envs})")
 
-
-def _yaw_first(euler: np.ndarray) -> np.ndarray:
-    """Quaternions of a yaw about the world z followed by the object's x-y-z orientation: the drawn yaw turns
-    the object as it stands."""
-    yaw = np.zeros_like(euler)
-    yaw[:, 2] = euler[:, 2]
-    tilt = euler.copy()
-    tilt[:, 2] = 0.0
-    return _qmul(_euler_quat(yaw), _euler_quat(tilt))

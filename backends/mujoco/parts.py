@@ -14,7 +14,8 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from lapp_backends.mujoco.articulated import ArticulatedBackend, _euler_quat
+from lapp_backends.mujoco.articulated import ArticulatedBackend
+from lapp_backends.rotations import euler_quat, rotate_inverse
 
 _SIZE_KEYS = ("njmax", "nconmax", "nuser_jnt", "nuser_site", "nuser_tendon", "nuser_actuator", "nuser_sensor",
               "nstack")
@@ -63,16 +64,16 @@ class PartsBackend(ArticulatedBackend):
             pose = self.sim.parts.get(part.name)
             pos = pose.pos if pose is not None and pose.pos is not None else part.pos
             euler = pose.euler if pose is not None and pose.euler is not None else part.euler
-            mount = scene.worldbody.add_body(name=f"{part.name}/mount", pos=list(pos), quat=list(_euler_quat(euler)),
+            mount = scene.worldbody.add_body(name=f"{part.name}/mount", pos=list(pos), quat=list(euler_quat(euler)),
                                              gravcomp=1.0)
             mount.explicitinertial, mount.mass, mount.inertia = True, 0.1, [1e-3, 1e-3, 1e-3]
             if robot.mount is not None:
                 for joint in robot.actuated_joints:
                     if joint.name.startswith(f"{part.name}/mount_"):
                         axis = np.asarray(joint.axis, dtype=np.float64)
-                        local = _rotate_inverse(_euler_quat(euler), axis)  # the world axis in the mount's frame
+                        local = rotate_inverse(euler_quat(euler)[None], axis[None])[0]  # in the mount's frame
                         mount.add_joint(name=joint.name, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=list(local),
-                                        range=list(robot.mount.range), damping=5.0, armature=0.1)
+                                        range=list(robot.mount.range), damping=5.0, armature=0.1)  # calm, stable
             copy = _part_spec(folder, model.strip)
             root = copy.body(root_name)
             root.pos = [0.0, 0.0, 0.0]  # the packaged scene's own offset; the mount places the copy
@@ -89,10 +90,3 @@ def _descendants(body: mujoco.MjsBody) -> list[mujoco.MjsBody]:
         out += [child, *_descendants(child)]
     return out
 
-
-def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                    [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                    [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-    return rot.T @ v
