@@ -10,6 +10,8 @@ from lapp_cli.metrics.library import compute, episode_metric, episode_metrics, u
 from lapp_cli.state import schema_for
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
+HANDS_STATE = schema_for("shadow_hands")  # the bimanual family's, as the two Shadow Hands have it
+STATE = {**HANDS_STATE, **GO2_STATE}
 
 DT = 0.02
 
@@ -29,8 +31,8 @@ PRONK = repeat([[1, 1, 1, 1]] * 3 + [[0, 0, 0, 0]] * 3, 4)
 
 
 def metric(name: str, dt: float = DT, **arrays_and_params) -> np.ndarray:
-    seg = {k: v for k, v in arrays_and_params.items() if k in GO2_STATE}
-    params = {k: v for k, v in arrays_and_params.items() if k not in GO2_STATE}
+    seg = {k: v for k, v in arrays_and_params.items() if k in STATE}
+    params = {k: v for k, v in arrays_and_params.items() if k not in STATE}
     return compute(name, seg, dt, params)
 
 
@@ -167,15 +169,67 @@ def test_body_contact_rates():
     np.testing.assert_allclose(metric("collision_rate", collisions=coll), [0.5])
 
 
+def column(*values: float) -> list[list[float]]:
+    """One segment's scalar entry over its steps, (T, 1)."""
+    return [[v] for v in values]
+
+
+def yaw_quat(angle: float) -> list[float]:
+    return [float(np.cos(angle / 2)), 0.0, 0.0, float(np.sin(angle / 2))]
+
+
+@covers("object_goal_distance", "object_at_goal", "spout_container_distance", "spout_over_container")
+def test_distance_metrics_reduce_over_the_steps():
+    d = batch(column(0.3, 0.04, 0.2, 0.02), column(0.1, 0.1, 0.1, 0.1))
+    np.testing.assert_allclose(metric("object_goal_distance", object_goal_distance=d), [0.14, 0.1])
+    np.testing.assert_allclose(metric("object_goal_distance", object_goal_distance=d, reduce="last"), [0.02, 0.1])
+    np.testing.assert_allclose(metric("object_goal_distance", object_goal_distance=d, reduce="min"), [0.02, 0.1])
+    np.testing.assert_allclose(metric("object_at_goal", object_goal_distance=d), [0.5, 0.0])
+    np.testing.assert_allclose(metric("spout_container_distance", spout_to_container=d, reduce="last"), [0.02, 0.1])
+    np.testing.assert_allclose(metric("spout_over_container", spout_to_container=d, threshold=0.15), [0.5, 1.0])
+    with pytest.raises(ValueError, match="reduce must be one of"):
+        metric("object_goal_distance", object_goal_distance=d, reduce="median")
+
+
+@covers("cup_rotation_error", "cup_at_goal")
+def test_cup_metrics_measure_the_turn_left_to_the_goal_yaw():
+    quats = batch([yaw_quat(np.pi / 2), yaw_quat(0.0), yaw_quat(-np.pi / 2 + 0.1)])  # 180, 90, ~6 deg off
+    err = metric("cup_rotation_error", object_quat=quats, goal_yaw=-np.pi / 2, reduce="last")
+    np.testing.assert_allclose(err, [0.1], atol=1e-4)
+    full = metric("cup_rotation_error", object_quat=quats, goal_yaw=-np.pi / 2)
+    np.testing.assert_allclose(full, [(np.pi + np.pi / 2 + 0.1) / 3], atol=1e-4)
+    np.testing.assert_allclose(metric("cup_at_goal", object_quat=quats, goal_yaw=-np.pi / 2), [1 / 3])
+    # q and -q are the same orientation
+    flipped = batch([[-x for x in yaw_quat(-np.pi / 2)]])
+    np.testing.assert_allclose(metric("cup_rotation_error", object_quat=flipped, goal_yaw=-np.pi / 2), [0.0],
+                               atol=1e-3)
+
+
+@covers("fingertips_near_object", "handle_distance", "object_speed", "forefinger_to_handle",
+        "forefinger_to_container")
+def test_hand_metrics_on_known_distances():
+    far, near = [0.1] * 5, [0.1, 0.02, 0.1, 0.1, 0.1]
+    right, left = batch([far, near, far, far]), batch([far, far, near, far])
+    np.testing.assert_allclose(metric("fingertips_near_object", right_tips_to_object=right,
+                                      left_tips_to_object=left), [0.5])
+    handles = batch(column(0.1, 0.3)), batch(column(0.3, 0.1))
+    np.testing.assert_allclose(metric("handle_distance", left_palm_to_left_handle=handles[0],
+                                      right_palm_to_right_handle=handles[1]), [0.2])
+    np.testing.assert_allclose(metric("object_speed", object_lin_vel=batch([[3.0, 4.0, 0.0], [0.0, 0.0, 1.0]])), [3.0])
+    np.testing.assert_allclose(metric("forefinger_to_handle", left_forefinger_to_handle=handles[0]), [0.2])
+    np.testing.assert_allclose(metric("forefinger_to_container", right_forefinger_to_container=handles[1]), [0.2])
+
+
 def test_every_metric_is_tested_and_documented():
     assert set(METRICS) == TESTED
     for name, entry in METRICS.items():
-        assert entry.doc and entry.requires and set(entry.requires) <= set(GO2_STATE), name
+        assert entry.doc and entry.requires, name
+        assert set(entry.requires) <= set(GO2_STATE) or set(entry.requires) <= set(HANDS_STATE), name
 
 
 def test_batched_equals_one_at_a_time():
     rng = np.random.default_rng(3)
-    seg = {name: rng.normal(size=(5, 24, *GO2_STATE[name].shape)) for name in GO2_STATE}
+    seg = {name: rng.normal(size=(5, 24, *STATE[name].shape)) for name in STATE}
     for name in ("feet_contacts", "base_contact", "collisions"):
         seg[name] = (seg[name] > 0).astype(np.float64)
     for name in METRICS:
