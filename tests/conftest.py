@@ -10,6 +10,16 @@ ROOT = Path(__file__).resolve().parents[1]
 TASKS = ROOT / "tasks"
 LAPP = shutil.which("lapp", path=str(Path(sys.executable).parent)) or "lapp"
 
+
+def legged_task_files() -> list[Path]:
+    """The shipped tasks of legged robots: the ones PyBullet builds (the Shadow Hands' run on MuJoCo only)."""
+    from lapp_backends.robots import resolve_robot
+
+    from lapp_cli.spec import load_task
+
+    return [p for p in sorted(TASKS.glob("*.toml")) if resolve_robot(load_task(p).sim.robot).family == "legged"]
+
+
 # Small but real training settings: every stage of the loop runs (initial labels, refits, FIFO turnover,
 # PPO updates, checkpoints) in seconds.
 SMALL = [

@@ -15,10 +15,10 @@ from lapp_cli.spec import SpecError, load_task
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
 
-from .conftest import SMALL, TASKS
+from .conftest import SMALL, TASKS, legged_task_files
 
 torch.set_num_threads(1)
-TASK_FILES = sorted(TASKS.glob("*.toml"))
+TASK_FILES = legged_task_files()
 
 
 def test_every_task_terrain_is_supported() -> None:

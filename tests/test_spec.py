@@ -11,7 +11,7 @@ from lapp_cli.spec import SpecError, load_task, resolved_dict
 from lapp_cli.spec.loader import dumps_toml, parse_override
 from lapp_cli.spec.secrets import check_sendable
 
-from .conftest import LAPP, TASKS
+from .conftest import LAPP, TASKS, legged_task_files
 
 
 def write(path: Path, text: str) -> Path:
@@ -175,8 +175,14 @@ def test_resolved_spec_round_trips_and_redacts_secrets(tmp_path: Path) -> None:
 
 
 def test_pybullet_support_is_checked_at_validation() -> None:
+    legged = legged_task_files()
     for path in sorted(TASKS.glob("*.toml")):
-        assert load_task(path, ["sim.backend=pybullet"]).sim.backend == "pybullet"
+        if path in legged:
+            assert load_task(path, ["sim.backend=pybullet"]).sim.backend == "pybullet"
+        else:  # the Shadow Hands
+            with pytest.raises(SpecError, match="runs on mujoco"):
+                load_task(path, ["sim.backend=pybullet"])
+    assert len(legged) == len(list(TASKS.glob("*.toml"))) - 3
     with pytest.raises(SpecError, match="not supported on pybullet") as err:
         load_task(TASKS / "plane.toml", ["sim.backend=pybullet", "sim.robot=menagerie:unitree_go2"])
     assert err.value.key == "sim.robot"
