@@ -193,8 +193,8 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
         ax.set_title(title)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
-        for c in summary["cells"]:
-            label = f"{c['task']} / {c['setting']}"
+        for k, c in enumerate(summary["cells"]):
+            label, colour = f"{c['task']} / {c['setting']}", f"C{k % 10}"  # one colour per cell in every panel
             if tag:  # from each seed's TensorBoard events, on the iterations every seed logged
                 series = [dict(zip(sc[tag][0].tolist(), sc[tag][1].tolist(), strict=True))
                           for s in c["seeds"] if tag in (sc := scalars_of(s["run"]))]
@@ -212,8 +212,8 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
                 values = np.stack([mean - std, mean, mean + std])
             if len(steps) == 0:
                 continue
-            line = ax.plot(steps, values.mean(axis=0) if tag else values[1], label=label)[0]
-            ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2)
+            ax.plot(steps, values.mean(axis=0) if tag else values[1], label=label, color=colour)
+            ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=colour, alpha=0.2)
         if ax.lines:
             ax.legend(fontsize=8)
     for ax in axes[len(panels):]:
