@@ -58,20 +58,26 @@ class MujocoBackend(BackendCore):
             return super().__new__(ArticulatedBackend)
         return super().__new__(cls)
 
+    label = "MuJoCo"  # in the CPU-tensor error
+
     def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
-        self._require_cpu(device, "MuJoCo")
+        self._require_cpu(device, self.label)
         self._setup_core(sim, resolve_robot(sim.robot), reads)
         self.model = self._compile()
-        self.nthread = sim.solver.nthread or available_cores()
+        self._load()
+        self._setup_constants()
+        self._setup_state()
+        self.reset()
+
+    def _load(self) -> None:
+        """The stepper of the compiled model and the host arrays the readout reads (``_qpos`` ...)."""
+        self.nthread = self.sim.solver.nthread or available_cores()
         self.batch = mj_batch.Batch(self.model, self.num_envs, nthread=self.nthread, persistent=True)
         self._qpos = self.batch.bind("qpos")
         self._qvel = self.batch.bind("qvel")
         self._ctrl = self.batch.bind("ctrl")
         self._sensordata = self.batch.bind("sensordata")
         self._actuator_force = self.batch.bind("actuator_force")
-        self._setup_constants()
-        self._setup_state()
-        self.reset()
 
     # ------------------------------------------------------------------ setup
     def _compile(self) -> mujoco.MjModel:

@@ -23,7 +23,6 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 from lapp_backends.mujoco.backend import MujocoBackend
-from lapp_backends.robots import resolve_robot
 from lapp_backends.warp.support import check_supported
 
 if TYPE_CHECKING:
@@ -50,27 +49,21 @@ class WarpBackend(MujocoBackend):
     def __new__(cls, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> WarpBackend:
         return object.__new__(cls)
 
-    def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
-        import warp as wp
+    label = "warp"  # its named state is on the host too (see the module docstring)
 
-        self._require_cpu(device, "warp")  # the named state is on the host (see the module docstring)
+    def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
         check_supported(sim)
         os.environ.setdefault("WARP_CACHE_PATH", os.path.expanduser("~/.cache/warp"))  # kernels compile once
-        wp.config.quiet = True
-        self._setup_core(sim, resolve_robot(sim.robot), reads)
-        self.model = self._compile()
-        self.nthread = 1
-        self.wp_device = warp_device(sim.warp_device)
-        self._wp = wp
-        self._load()
-        self._setup_constants()
-        self._setup_state()
-        self.reset()
+        super().__init__(sim, device, reads)
 
     def _load(self) -> None:
         import mujoco_warp as mjw
+        import warp as wp
 
-        wp, n = self._wp, self.num_envs
+        wp.config.quiet = True
+        self.nthread = 1
+        self.wp_device = warp_device(self.sim.warp_device)
+        self._wp, n = wp, self.num_envs
         self._mjw = mjw
         host = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, host)
