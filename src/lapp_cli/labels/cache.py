@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import random
 import sqlite3
 import threading
 import time
@@ -25,6 +26,12 @@ from lapp_cli.io import check_writable
 from lapp_cli.spec.errors import SpecError
 
 FILE_NAME = "replies.sqlite"
+LOCK_TIMEOUT_S = 30.0
+
+
+def _is_contention(exc: sqlite3.OperationalError) -> bool:
+    text = str(exc).lower()
+    return "locked" in text or "busy" in text
 
 
 def cache_key(model: str, messages: Sequence[Mapping[str, str]], sample: int) -> str:
@@ -56,10 +63,25 @@ class ReplyCache:
         self._db = self._open()
 
     def _open(self) -> sqlite3.Connection:
-        db = None
+        # Two processes opening a new cache at once can meet SQLITE_BUSY that SQLite returns at once instead
+        # of waiting (switching to WAL, or two readers both upgrading to write): that is contention, not
+        # damage, so the whole opening sequence is retried until the lock timeout.
+        deadline = time.monotonic() + LOCK_TIMEOUT_S
+        while True:
+            try:
+                return self._try_open()
+            except sqlite3.OperationalError as exc:
+                if not _is_contention(exc) or time.monotonic() > deadline:
+                    raise self._damaged(exc) from None
+            except (sqlite3.Error, OSError) as exc:
+                raise self._damaged(exc) from None
+            time.sleep(random.uniform(0.01, 0.05))
+
+    def _try_open(self) -> sqlite3.Connection:
+        db = sqlite3.connect(self.path, timeout=LOCK_TIMEOUT_S, check_same_thread=False, isolation_level=None)
         try:
-            db = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False, isolation_level=None)
-            db.execute("PRAGMA journal_mode=WAL")
+            if db.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across a process crash
             db.execute("CREATE TABLE IF NOT EXISTS replies (key TEXT PRIMARY KEY, model TEXT, sample INTEGER, "
                        "content TEXT, prompt_tokens INTEGER, completion_tokens INTEGER, cost_usd REAL, "
@@ -67,17 +89,18 @@ class ReplyCache:
             # a truncated file can open and still fail on the first read: check every page now
             verdict = db.execute("PRAGMA quick_check").fetchone()
             columns = [row[1] for row in db.execute("PRAGMA table_info(replies)")]
-        except (sqlite3.Error, OSError) as exc:
-            if db is not None:
-                db.close()
-            raise SpecError(self.path, "llm.cache", f"cannot open the reply cache: damaged or not SQLite "
-                            f"({type(exc).__name__}: {exc}); move it away or point llm.cache at another "
-                            "folder") from None
+        except BaseException:
+            db.close()
+            raise
         if verdict is None or verdict[0] != "ok" or columns[:4] != ["key", "model", "sample", "content"]:
             db.close()
             raise SpecError(self.path, "llm.cache", "the reply cache is damaged (SQLite quick_check failed or "
                             "another table layout); move it away or point llm.cache at another folder")
         return db
+
+    def _damaged(self, exc: BaseException) -> SpecError:
+        return SpecError(self.path, "llm.cache", f"cannot open the reply cache: damaged or not SQLite "
+                         f"({type(exc).__name__}: {exc}); move it away or point llm.cache at another folder")
 
     def get(self, model: str, messages: Sequence[Mapping[str, str]], samples: Sequence[int]
             ) -> dict[int, CachedReply]:
