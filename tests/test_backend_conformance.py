@@ -216,7 +216,8 @@ class WarpPoke(Poke):
         b._pull_from_device()
 
     def total_masses(self) -> np.ndarray:
-        return np.full(self.backend.num_envs, self.backend.model.body_mass.sum())
+        masses = self.backend.wmodel.body_mass.numpy()  # one row shared by all worlds, or one per world
+        return np.broadcast_to(masses.sum(axis=1), (self.backend.num_envs,))
 
 
 def poke(backend: Any) -> Poke:
@@ -291,6 +292,16 @@ def test_stands_three_seconds_at_the_default_pose(make: Callable[..., Any]) -> N
     assert -s["feet_heights"].min() < 0.002  # the feet barely sink
     weight = load_robot().total_mass * 9.81
     assert s["feet_contact_forces"][0, :, 2].sum() == pytest.approx(weight, rel=0.03)
+
+
+def test_each_env_stands_on_the_feet_with_its_own_randomised_weight(make: Callable[..., Any]) -> None:
+    backend = make(SimSpec(num_envs=4, init=STILL_START, randomization={"mass_scale": (0.85, 1.0)}))
+    for _ in range(round(2.0 / backend.dt)):  # settled, as the standing test above
+        assert not backend.step(torch.zeros(4, 12)).dones.any()
+    weights = poke(backend).total_masses() * 9.81
+    assert np.ptp(weights) > 0.5 * 9.81  # the draws differ by more than half a kilogram
+    carried = backend.state["feet_contact_forces"][:, :, 2].sum(dim=1).numpy()
+    assert carried == pytest.approx(weights, rel=0.03)  # the simulated masses, not the model's own
 
 
 def test_open_loop_trot_walks_forward_on_alternating_diagonals(make: Callable[..., Any]) -> None:

@@ -12,6 +12,7 @@ import torch
 from lapp_backends.mujoco import MujocoBackend
 
 from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec.models import InitSpec, TerrainSpec
 
 from .conftest import LAPP, ROOT, SMALL, TASKS
 from .test_backend_conformance import trot_action
@@ -63,13 +64,47 @@ def test_the_feet_touch_the_ground_on_the_same_steps(trots) -> None:
     assert 0.2 < trots["warp"]["feet_contacts"].mean() < 0.9  # the trot lifts feet and sets them down
 
 
+def _drop_off_the_platforms(backend) -> None:
+    """Every env's base over rough ground beside its tile's flat platform, feet 2 cm above the highest point
+    under them, at rest; then the derived quantities and the named state at that pose."""
+    terrain, rows = backend.terrain, np.arange(backend.num_envs)
+    tiles = terrain.origins[rows % terrain.num_tiles]
+    x, y = tiles[:, 0] + 1.9, tiles[:, 1] + 1.4  # the platform is 2 m square
+    feet = [(dx, dy) for dx in (-0.2, 0.2) for dy in (-0.15, 0.15)]
+    ground = np.max([terrain.height(x + dx, y + dy) for dx, dy in feet], axis=0)
+    backend._qpos[:, 0], backend._qpos[:, 1], backend._qpos[:, 2] = x, y, ground + 0.34
+    backend._qvel[:] = 0.0
+    backend._settle(rows)
+    backend._read(rows)
+
+
+@pytest.mark.parametrize("kind", ["stairs", "wave"])  # boxes on the plane (stairs, obstacles); a height field
+def test_a_robot_dropped_on_rough_ground_lands_as_on_the_mujoco_backend(kind: str) -> None:
+    terrain = TerrainSpec(type=kind, rows=1, cols=1, tile_size=6.0, difficulty=1.0)
+    still = InitSpec(joint_pos_scale=(1.0, 1.0), base_vel=0.0)
+    record: dict[str, dict[str, np.ndarray]] = {}
+    for name, cls in (("mujoco", MujocoBackend), ("warp", WarpBackend)):
+        backend = cls(plane_sim(name, num_envs=1, terrain=terrain, init=still))
+        _drop_off_the_platforms(backend)
+        assert backend.state["ground_height"][0, 0] > 0.05  # over the rough part, not the flat platform
+        steps: dict[str, list[np.ndarray]] = {"base_height": [], "feet_heights": [], "feet_contacts": []}
+        for _ in range(round(0.8 / backend.dt)):
+            assert not backend.step(torch.zeros(1, 12)).dones.any()
+            for key, values in steps.items():
+                values.append(backend.state[key][0].numpy().copy())
+        backend.close()
+        record[name] = {k: np.stack(v) for k, v in steps.items()}
+    mj, wp = record["mujoco"], record["warp"]
+    assert np.abs(wp["base_height"] - mj["base_height"]).max() < 0.02  # m, over the whole landing
+    assert ((wp["feet_contacts"] > 0.5) == (mj["feet_contacts"] > 0.5)).mean() >= 0.9
+    assert wp["feet_contacts"].any()  # it landed on the terrain's geometry ...
+    assert wp["feet_heights"].min() > -0.01  # ... where the height query says the ground is
+
+
 def test_what_warp_cannot_simulate_yet_is_one_spec_error_naming_the_key() -> None:
     with pytest.raises(SpecError) as err:
-        load_task(TASKS / "stairs.toml", ["sim.backend='warp'"])
-    assert any(p.key == "sim.terrain.type" for p in err.value.problems)
-    with pytest.raises(SpecError) as err:
-        load_task(TASKS / "plane.toml", ["sim.backend='warp'", "sim.randomization.friction=[0.5, 1.0]"])
-    assert [p.key for p in err.value.problems] == ["sim.randomization.friction"]
+        load_task(TASKS / "hand_over.toml", ["sim.backend='warp'"])
+    assert [p.key for p in err.value.problems] == ["sim.robot"]
 
 
 def test_without_the_warp_extra_the_backend_names_the_install(monkeypatch: pytest.MonkeyPatch) -> None:

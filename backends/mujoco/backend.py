@@ -189,28 +189,38 @@ class MujocoBackend(BackendCore):
         rand, st = self.sim.randomization, self._streams
         if rand.friction is not None:
             mu = st.uniform(rows, *rand.friction, 1)
-            friction = self.batch.expand("geom_friction")
+            friction = self._per_env("geom_friction")
             foot_mu = np.array([self.robot.geom(f).contact.friction[0] for f in self.robot.feet])
             friction[rows[:, None], self._foot_geoms[None, :], 0] = mu * foot_mu
             friction[rows[:, None], self._terrain_geoms[None, :], 0] = mu
         if rand.restitution is not None:
             e = st.uniform(rows, *rand.restitution, 1)
             foot = self.robot.foot_contact
-            solref = self.batch.expand("geom_solref")
+            solref = self._per_env("geom_solref")
             solref[rows[:, None], self._foot_geoms[None, :]] = restitution_solref(e, foot.solref, foot.solimp)
-        if rand.mass_scale is None and rand.added_mass is None:
-            return
-        scale = st.uniform(rows, *(rand.mass_scale or (1.0, 1.0)), 1)
-        added = st.uniform(rows, *(rand.added_mass or (0.0, 0.0)), 1)[:, 0]
-        mass = self.batch.expand("body_mass")
-        inertia = self.batch.expand("body_inertia")
-        mass[rows] = self._body_mass0 * scale
-        inertia[rows] = self._body_inertia0 * scale[:, :, None]
-        base = self._base_body
-        scaled_base = mass[rows, base].copy()
-        mass[rows, base] = scaled_base + added
-        inertia[rows, base] *= ((scaled_base + added) / scaled_base)[:, None]  # same shape, heavier
-        self.batch.set_const(rows)
+        masses = rand.mass_scale is not None or rand.added_mass is not None
+        if masses:
+            scale = st.uniform(rows, *(rand.mass_scale or (1.0, 1.0)), 1)
+            added = st.uniform(rows, *(rand.added_mass or (0.0, 0.0)), 1)[:, 0]
+            mass = self._per_env("body_mass")
+            inertia = self._per_env("body_inertia")
+            mass[rows] = self._body_mass0 * scale
+            inertia[rows] = self._body_inertia0 * scale[:, :, None]
+            base = self._base_body
+            scaled_base = mass[rows, base].copy()
+            mass[rows, base] = scaled_base + added
+            inertia[rows, base] *= ((scaled_base + added) / scaled_base)[:, None]  # same shape, heavier
+        if masses or rand.friction is not None or rand.restitution is not None:
+            self._model_changed(rows, masses)
+
+    def _per_env(self, field: str) -> np.ndarray:
+        """A model field with one row per env (n, ...), written in place by the randomisation."""
+        return self.batch.expand(field)
+
+    def _model_changed(self, rows: np.ndarray, masses: bool) -> None:
+        """After ``_per_env`` fields were written for ``rows``: recompute what masses derive (``set_const``)."""
+        if masses:
+            self.batch.set_const(rows)
 
     # ------------------------------------------------------------------ state
     def _read(self, rows: np.ndarray | slice) -> None:

@@ -32,6 +32,8 @@ if TYPE_CHECKING:
 CONTACTS_PER_WORLD = 64
 CONSTRAINTS_PER_WORLD = 256
 MIRRORED = ("qpos", "qvel", "ctrl", "sensordata", "actuator_force")
+# what set_const derives from masses and inertias (its FIXED and INERT0 groups)
+MASS_DERIVED = ("body_subtreemass", "body_invweight0", "dof_invweight0", "tendon_invweight0", "actuator_acc0")
 
 
 def warp_device(wanted: str) -> str:
@@ -65,8 +67,9 @@ class WarpBackend(MujocoBackend):
         self.wp_device = warp_device(self.sim.warp_device)
         self._wp, n = wp, self.num_envs
         self._mjw = mjw
+        # a fresh MjData, not forwarded: at qpos0 the robot may stand inside a terrain (a one-tile stairs
+        # pyramid), and put_data would size the contact buffer to those contacts; every env is reset first
         host = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, host)
         with wp.ScopedDevice(self.wp_device):
             self.wmodel = mjw.put_model(self.model)
             if hasattr(self.wmodel.opt, "warn_overflow"):  # solver-limit notices, one line per world and step
@@ -80,6 +83,7 @@ class WarpBackend(MujocoBackend):
         self._qpos, self._qvel, self._ctrl = self._host["qpos"], self._host["qvel"], self._host["ctrl"]
         self._sensordata, self._actuator_force = self._host["sensordata"], self._host["actuator_force"]
         self._reset_mask = wp.zeros(n, dtype=bool, device=self.wp_device)
+        self._per_env_host: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ host <-> device
     def _push_to_device(self, names: tuple[str, ...] = ("qpos", "qvel", "ctrl")) -> None:
@@ -132,8 +136,35 @@ class WarpBackend(MujocoBackend):
     def close(self) -> None:
         self.wdata = self.wmodel = None  # type: ignore[assignment]
 
-    def _randomize_model(self, rows: np.ndarray) -> None:
-        """Nothing: per-env model randomisation is refused up front (``check_supported``)."""
+    # ------------------------------------------------------------------ per-env model fields
+    def _per_env(self, field: str) -> np.ndarray:
+        """Host rows (n, ...) of a model field made per-world on the device: warp indexes a model field by
+        ``world % rows``, so a field of n rows gives each world its own value (one row is shared by all)."""
+        if field not in self._per_env_host:
+            shared = getattr(self.wmodel, field)
+            rows = np.broadcast_to(shared.numpy()[:1], (self.num_envs, *shared.numpy().shape[1:])).copy()
+            per_world = self._wp.array(rows, dtype=shared.dtype, device=self.wp_device)
+            setattr(self.wmodel, field, per_world)
+            self._per_env_host[field] = per_world.numpy() if self._on_host else rows
+        return self._per_env_host[field]
+
+    def _model_changed(self, rows: np.ndarray, masses: bool) -> None:
+        """Push the written per-env fields; after a mass change, ``set_const`` recomputes what masses derive
+        in every world, into per-world rows of those fields (shared rows would be written by all worlds)."""
+        if masses:
+            for field in MASS_DERIVED:
+                if getattr(self.wmodel, field).size:
+                    self._per_env(field)
+        if not self._on_host:
+            for field, host in self._per_env_host.items():
+                getattr(self.wmodel, field).assign(host)
+        if masses:
+            groups = self._mjw.SetConstGroup.FIXED | self._mjw.SetConstGroup.INERT0
+            self._quietly(self._mjw.set_const, self.wmodel, self.wdata, groups)
+            if not self._on_host:
+                for field in MASS_DERIVED:
+                    if field in self._per_env_host:
+                        self._per_env_host[field][:] = getattr(self.wmodel, field).numpy()
 
     def render(self, renderer: Any, env: int = 0, camera: Any = -1, decorate: Any = None) -> np.ndarray:
         """RGB frame of simulation ``env`` through a caller-owned ``mujoco.Renderer`` (from the host arrays)."""
