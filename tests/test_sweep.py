@@ -144,6 +144,33 @@ def test_a_killed_sweep_resumes_its_trials_from_their_checkpoints(tmp_path: Path
     assert sweep.load("plane-ppo-s1").state == "evaluated"
 
 
+def test_kill_of_a_sweep_stops_its_trials_at_a_checkpoint_and_a_rerun_finishes_them(tmp_path: Path) -> None:
+    path = tiny_sweep(tmp_path, 'ppo = ["preference.enabled=false"]', seeds="[0, 1]", iterations=40, parallel=1)
+    folder = tmp_path / "sweep"
+    # started in the background of a script: SIGINT is ignored there, `kill PID` (SIGTERM) is the way to stop
+    proc = subprocess.Popen([LAPP, "sweep", str(path), "--dir", str(folder)], cwd=ROOT, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    first = folder / "trials" / "plane-ppo-s0" / "runs"
+    deadline = time.time() + 300
+    while not list(first.glob("*/*/checkpoints/000002/meta.json")) and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)  # the sweep only, not its process group
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 130, out
+    assert not _group_alive(proc.pid)  # its trial stopped with it: nothing is left writing the run
+    sweep = SweepDir(folder)
+    stopped = sweep.load("plane-ppo-s0")
+    assert stopped.state == "stopped" and sweep.load("plane-ppo-s1").state == "pending"
+    (run,) = first.glob("*/*/spec.toml")
+    saved = sorted(p.name for p in (run.parent / "checkpoints").iterdir())
+    assert saved[-1] != "000040"  # stopped mid-run, at a checkpoint of its own
+    rerun = lapp("sweep", str(path), "--dir", str(folder), "--set", "eval.checkpoints=\"latest\"")
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert sweep.load("plane-ppo-s0").state == "evaluated" and len(sweep.load("plane-ppo-s0").sessions) == 2
+    assert sweep.load("plane-ppo-s1").state == "evaluated"
+
+
 def _group_alive(pgid: int) -> bool:
     """Whether a process of group ``pgid`` still runs (zombies, dead but not reaped, do not count)."""
     for stat in Path("/proc").glob("[0-9]*/stat"):

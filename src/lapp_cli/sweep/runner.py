@@ -13,8 +13,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from datetime import datetime
@@ -26,6 +28,37 @@ from lapp_cli.sweep.spec import SweepSpec
 from lapp_cli.sweep.trials import SweepDir, Trial
 
 INTERRUPTED = 130
+_RUNNING: set[subprocess.Popen[str]] = set()  # this process's trial subprocesses (local runs)
+_RUNNING_LOCK = threading.Lock()
+_STOP = threading.Event()  # set by a SIGTERM to the sweep: running trials checkpoint, no more start
+
+
+class Stopped(Exception):
+    """A trial's evaluation was cut short by a stop of the sweep; it is evaluated on the next run."""
+
+
+def _run(cmd: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """``subprocess.run`` that a stop of the sweep can reach: the child is known until it ends."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    with _RUNNING_LOCK:
+        _RUNNING.add(proc)
+    try:
+        if _STOP.is_set():  # the stop came while this child was starting
+            proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate()
+    finally:
+        with _RUNNING_LOCK:
+            _RUNNING.discard(proc)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+def _stop_trials(signum: int, frame: Any) -> None:
+    """SIGTERM to ``lapp sweep`` (``kill PID``): pass it on to the running trials, which write a checkpoint
+    and exit as stopped (a trial's SIGINT is ignored when the sweep was started in the background)."""
+    _STOP.set()
+    with _RUNNING_LOCK:
+        for proc in _RUNNING:
+            proc.send_signal(signal.SIGTERM)
 
 
 def lapp_command() -> list[str]:
@@ -118,7 +151,9 @@ def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
         cmd = [*lapp_command(), "eval", trial.run, "--checkpoint", str(iteration), "--metric", ",".join(ev.metrics),
                "--episodes", str(ev.episodes), "--json", *(["--command", repr(ev.command)] if ev.command is not None
                                                             else [])]
-        out = subprocess.run(cmd, capture_output=True, text=True, env=thread_env(spec.sweep.threads))
+        out = _run(cmd, thread_env(spec.sweep.threads))
+        if out.returncode != 0 and _STOP.is_set():
+            raise Stopped
         if out.returncode != 0:
             raise RuntimeError(f"lapp eval of checkpoint {iteration} failed: {out.stderr.strip()[-300:]}")
         metrics = {name: {k: s[k] for k in ("mean", "std")} for name, s in json.loads(out.stdout)["metrics"].items()}
@@ -141,8 +176,7 @@ def run_trial(sweep_path: str, trial_id: str, spec_json: str, cost_cap: float | 
             trial.state, trial.error = "training", None
             trial.sessions.append([time.time(), None])
             sweep.save(trial)
-            proc = subprocess.run(train_command(trial, spec, run_root, cost_cap), capture_output=True, text=True,
-                                  env=env)
+            proc = _run(train_command(trial, spec, run_root, cost_cap), env)
             trial.sessions[-1][1] = time.time()
             trial.run = trial.run or _newest_run(run_root)
             if proc.returncode == INTERRUPTED:
@@ -157,6 +191,8 @@ def run_trial(sweep_path: str, trial_id: str, spec_json: str, cost_cap: float | 
             _evaluate(trial, spec, sweep)
             trial.state = "evaluated"
             sweep.save(trial)
+    except Stopped:  # trained, partly evaluated: the next run evaluates the rest
+        return {"id": trial.id, "state": "stopped", "error": None}
     except (RuntimeError, OSError, ValueError, KeyError, TypeError, SpecError) as exc:
         trial.state, trial.error = "failed", str(exc)[-500:]
         sweep.save(trial)
@@ -181,6 +217,7 @@ def schedule(spec: SweepSpec, sweep: SweepDir, trials: list[Trial], slots: int,
     in_flight: dict[Any, tuple[Trial, float | None]] = {}
     stopping = False
     while todo or in_flight:
+        stopping = stopping or _STOP.is_set()
         while todo and len(in_flight) < slots and not stopping:
             trial = todo.pop(0)
             cap = None
@@ -201,10 +238,23 @@ def schedule(spec: SweepSpec, sweep: SweepDir, trials: list[Trial], slots: int,
 
 def run_local(spec: SweepSpec, sweep: SweepDir, trials: list[Trial], report: Callable[[dict], None]
               ) -> list[dict[str, Any]]:
+    spec_json = spec.model_dump_json()
+    _STOP.clear()
+    try:
+        previous = signal.signal(signal.SIGTERM, _stop_trials)
+    except ValueError:  # not the main thread: no signal to pass on
+        return _run_pool(spec, sweep, trials, report, spec_json)
+    try:
+        return _run_pool(spec, sweep, trials, report, spec_json)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run_pool(spec: SweepSpec, sweep: SweepDir, trials: list[Trial], report: Callable[[dict], None],
+              spec_json: str) -> list[dict[str, Any]]:
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor
     from concurrent.futures import wait as wait_futures
 
-    spec_json = spec.model_dump_json()
     with ThreadPoolExecutor(max_workers=spec.parallel) as pool:
         def submit(trial: Trial, cap: float | None) -> Any:
             return pool.submit(run_trial, str(sweep.path), trial.id, spec_json, cap)
