@@ -142,7 +142,8 @@ class WarpBackend(MujocoBackend):
         ``world % rows``, so a field of n rows gives each world its own value (one row is shared by all)."""
         if field not in self._per_env_host:
             shared = getattr(self.wmodel, field)
-            rows = np.broadcast_to(shared.numpy()[:1], (self.num_envs, *shared.numpy().shape[1:])).copy()
+            first = shared.numpy()[:1]  # one device read
+            rows = np.broadcast_to(first, (self.num_envs, *first.shape[1:])).copy()
             per_world = self._wp.array(rows, dtype=shared.dtype, device=self.wp_device)
             setattr(self.wmodel, field, per_world)
             self._per_env_host[field] = per_world.numpy() if self._on_host else rows

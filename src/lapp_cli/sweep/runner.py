@@ -243,11 +243,12 @@ def run_local(spec: SweepSpec, sweep: SweepDir, trials: list[Trial], report: Cal
     try:
         previous = signal.signal(signal.SIGTERM, _stop_trials)
     except ValueError:  # not the main thread: no signal to pass on
-        return _run_pool(spec, sweep, trials, report, spec_json)
+        previous = None
     try:
         return _run_pool(spec, sweep, trials, report, spec_json)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _run_pool(spec: SweepSpec, sweep: SweepDir, trials: list[Trial], report: Callable[[dict], None],
