@@ -152,8 +152,10 @@ def test_a_plane_policy_fine_tunes_on_the_slippery_bouncy_transfer_floor(tmp_pat
     trainer = Trainer(spec, _new_run(spec), log=lambda _msg: None)
     model, feet = trainer.env.backend.model, trainer.env.backend._foot_geoms
     plane = load_task(TASKS / "plane.toml")
-    assert spec.sim.terrain.friction == 0.01 and spec.sim.terrain.restitution == 0.9
-    assert (model.geom_friction[feet, 0] < 0.05).all()  # the feet slide ...
+    # the paper's ground (0.01, 0.9) averaged with the robot's materials (1.0, 0), as PhysX combines them
+    assert spec.sim.terrain.friction == pytest.approx((1.0 + 0.01) / 2)
+    assert spec.sim.terrain.restitution == pytest.approx((0.0 + 0.9) / 2)
+    assert model.geom_friction[feet, 0] == pytest.approx(0.505)  # the feet slide half as well ...
     assert (model.geom_solref[feet] < 0).all()  # ... and bounce: the direct (-stiffness, -damping) form
     assert plane.sim.terrain.friction == 1.0 and plane.sim.terrain.restitution == 0.0
     final = trainer.train()
