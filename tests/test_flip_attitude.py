@@ -223,6 +223,14 @@ def test_turning_on_past_one_full_turn_earns_nothing_more(flips) -> None:
     progress = terms["flip_progress"]
     assert progress.sum() == pytest.approx(20.0 * 2 * math.pi, rel=1e-4)  # one turn's pay for two turns
     assert np.all(progress[FULL_TURN_STEPS // 2 + 1:] == 0.0)
+    # every spin term, not only flip_progress: nothing once the turn from upright is complete ...
+    turned = np.array([s["last_base_pitch_unwrapped"][0] for s in per_motion["tumble"][1:]]) <= -2 * math.pi
+    assert 0 < turned.sum() < FULL_TURN_STEPS - 10
+    for name in SPIN:
+        assert np.all(terms[name][turned] == 0.0), name
+    # ... so two turns pay no more than one clean flip does
+    clean = rewards(per_motion["flip"], backflip_table(), dt)
+    assert sum(terms[n].sum() for n in SPIN) <= sum(clean[n].sum() for n in SPIN) + 1e-6
     tumble = episode(per_motion["tumble"])
     assert episode_metric("backflip_rotation", tumble, dt) == pytest.approx(2 * 361.0, abs=0.5)
     assert episode_metric("backflip_rotation", tumble, dt, {"max_deg": 360.0}) == pytest.approx(360.0, abs=1e-6)

@@ -181,8 +181,8 @@ def test_defaults_are_the_papers():
     assert params("feet_air_time") == {"offset": 0.5, "min_command": 0.1}
     assert params("base_height_exp") == {"target": 0.34, "temperature": 5.0}
     assert params("base_height_sq") == {"target": 0.34}
-    assert params("pitch_rate") == {"min_rate": -7.0, "max_rate": 5.0, "positive_scale": 0.1}
-    assert params("gravity_rotation") == {"positive_scale": 20.0, "negative_scale": 2.0}
+    assert params("pitch_rate") == {"min_rate": -7.0, "max_rate": 5.0, "positive_scale": 0.1, "max_turn": math.inf}
+    assert params("gravity_rotation") == {"positive_scale": 20.0, "negative_scale": 2.0, "max_turn": math.inf}
     assert params("stumble") == {"horizontal_min": 5.0, "vertical_max": 1.0}
 
 
@@ -219,11 +219,15 @@ def test_gait_terms_hand_cases():
 
 def test_backflip_terms_hand_cases():
     rate = REWARD_TERMS.get("pitch_rate").fn
-    kw = {"min_rate": -7.0, "max_rate": 5.0, "positive_scale": 0.1}
-    assert rate(one_env(base_ang_vel=[0, -3.0, 0]), **kw).item() == pytest.approx(3.0)
-    assert rate(one_env(base_ang_vel=[0, -9.0, 0]), **kw).item() == pytest.approx(7.0)
-    assert rate(one_env(base_ang_vel=[0, 2.0, 0]), **kw).item() == pytest.approx(-0.2)
-    assert rate(one_env(base_ang_vel=[0, 8.0, 0]), **kw).item() == pytest.approx(-0.5)
+    kw = {"min_rate": -7.0, "max_rate": 5.0, "positive_scale": 0.1, "max_turn": math.inf}
+    turn = {"last_base_pitch_unwrapped": [-1.0]}  # a quarter turn and a bit back from upright
+    assert rate(one_env(base_ang_vel=[0, -3.0, 0], **turn), **kw).item() == pytest.approx(3.0)
+    assert rate(one_env(base_ang_vel=[0, -9.0, 0], **turn), **kw).item() == pytest.approx(7.0)
+    assert rate(one_env(base_ang_vel=[0, 2.0, 0], **turn), **kw).item() == pytest.approx(-0.2)
+    assert rate(one_env(base_ang_vel=[0, 8.0, 0], **turn), **kw).item() == pytest.approx(-0.5)
+    one_turn = {**kw, "max_turn": 2 * math.pi}  # the backflip task's: nothing past a full turn
+    assert rate(one_env(base_ang_vel=[0, -3.0, 0], **turn), **one_turn).item() == pytest.approx(3.0)
+    assert rate(one_env(base_ang_vel=[0, -3.0, 0], last_base_pitch_unwrapped=[-6.3]), **one_turn).item() == 0.0
 
     progress = REWARD_TERMS.get("pitch_progress").fn
     # across the +-pi seam: 3.1 -> -3.1 is a +0.083 rad step, not -6.2
@@ -232,16 +236,20 @@ def test_backflip_terms_hand_cases():
     assert progress(one_env(base_rpy=[0, 0.1, 0], last_base_rpy=[0, 0.3, 0])).item() == 0.0
 
     rot = REWARD_TERMS.get("gravity_rotation").fn
-    kw = {"positive_scale": 20.0, "negative_scale": 2.0}
+    kw = {"positive_scale": 20.0, "negative_scale": 2.0, "max_turn": math.inf}
     # upright half (g_z < 0): nose-up rotation lowers g_x -> rewarded
-    up = one_env(projected_gravity=[-0.2, 0, -0.98], last_projected_gravity=[-0.1, 0, -0.99])
+    up = one_env(projected_gravity=[-0.2, 0, -0.98], last_projected_gravity=[-0.1, 0, -0.99], **turn)
     assert rot(up, **kw).item() == pytest.approx(20.0 * 0.1, rel=1e-5)
     # upside-down half (g_z > 0): continuing the flip raises g_x -> rewarded
-    over = one_env(projected_gravity=[-0.8, 0, 0.6], last_projected_gravity=[-0.9, 0, 0.44])
+    over = one_env(projected_gravity=[-0.8, 0, 0.6], last_projected_gravity=[-0.9, 0, 0.44], **turn)
     assert rot(over, **kw).item() == pytest.approx(20.0 * 0.1, rel=1e-5)
     # the wrong way in the upright half -> penalised at the small scale
-    back = one_env(projected_gravity=[0.1, 0, -0.99], last_projected_gravity=[-0.1, 0, -0.99])
+    back = one_env(projected_gravity=[0.1, 0, -0.99], last_projected_gravity=[-0.1, 0, -0.99], **turn)
     assert rot(back, **kw).item() == pytest.approx(-2.0 * 0.2, rel=1e-5)
+    # the same rotation in a second turn earns nothing under a one-turn limit
+    second = one_env(projected_gravity=[-0.2, 0, -0.98], last_projected_gravity=[-0.1, 0, -0.99],
+                     last_base_pitch_unwrapped=[-6.5])
+    assert rot(second, **{**kw, "max_turn": 2 * math.pi}).item() == 0.0
 
 
 def test_importing_rewards_does_not_import_torch():

@@ -248,15 +248,23 @@ def foot_usage_lack(state: State) -> Tensor:
 # --- backflip shaping -----------------------------------------------------------------------------
 
 
-@REWARD_TERMS.register(requires=("base_ang_vel",), min_rate=-7.0, max_rate=5.0, positive_scale=0.1)
-def pitch_rate(state: State, min_rate: float, max_rate: float, positive_scale: float) -> Tensor:
+def _within_turn(state: State, max_turn: float) -> Tensor:
+    """True for a step that began short of ``max_turn`` rad of backward turn from upright (the step that
+    completes the turn still counts)."""
+    return state["last_base_pitch_unwrapped"][:, 0] > -max_turn
+
+
+@REWARD_TERMS.register(requires=("base_ang_vel", "last_base_pitch_unwrapped"), min_rate=-7.0, max_rate=5.0,
+                       positive_scale=0.1, max_turn=math.inf)
+def pitch_rate(state: State, min_rate: float, max_rate: float, positive_scale: float, max_turn: float) -> Tensor:
     """Signed backflip spin term on the body pitch rate r clamped to [min_rate, max_rate], rad/s.
 
     Backward rotation (nose up) is a negative pitch rate: -r is returned as a reward when r < 0, and
-    -positive_scale * r (a smaller penalty) when r >= 0.  Use weight 1.
+    -positive_scale * r (a smaller penalty) when r >= 0.  Use weight 1.  0 once the body has turned
+    ``max_turn`` rad back from upright (the paper's term has no such limit: inf).
     """
     rate = state["base_ang_vel"][:, 1].clamp(min=min_rate, max=max_rate)
-    return (-rate).where(rate < 0, -positive_scale * rate)
+    return (-rate).where(rate < 0, -positive_scale * rate) * _within_turn(state, max_turn)
 
 
 @REWARD_TERMS.register(requires=("base_rpy", "last_base_rpy"))
@@ -293,17 +301,18 @@ def flip_landed(state: State, turn: float, margin: float, threshold: float, min_
     return (turned & upright & standing).float()
 
 
-@REWARD_TERMS.register(requires=("projected_gravity", "last_projected_gravity"),
-                       positive_scale=20.0, negative_scale=2.0)
-def gravity_rotation(state: State, positive_scale: float, negative_scale: float) -> Tensor:
+@REWARD_TERMS.register(requires=("projected_gravity", "last_projected_gravity", "last_base_pitch_unwrapped"),
+                       positive_scale=20.0, negative_scale=2.0, max_turn=math.inf)
+def gravity_rotation(state: State, positive_scale: float, negative_scale: float, max_turn: float) -> Tensor:
     """Signed reward for the body-frame gravity x moving the way a backward flip moves it.
 
     With gravity g = (sin pitch, ., -cos pitch), a backflip first decreases g_x (while g_z < 0, upright
     half) and then increases it (g_z >= 0, upside-down half).  Returns positive_scale * |dg_x| when the
-    change goes the desired way, -negative_scale * |dg_x| otherwise.  Use weight 1.
+    change goes the desired way, -negative_scale * |dg_x| otherwise.  Use weight 1.  0 once the body has
+    turned ``max_turn`` rad back from upright (the paper's term has no such limit: inf).
     """
     g = state["projected_gravity"]
     delta = g[:, 0] - state["last_projected_gravity"][:, 0]
     aligned = (-delta).where(g[:, 2] < 0, delta) > 0
     size = delta.abs()
-    return (positive_scale * size).where(aligned, -negative_scale * size)
+    return (positive_scale * size).where(aligned, -negative_scale * size) * _within_turn(state, max_turn)
