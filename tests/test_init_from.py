@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -115,6 +116,24 @@ def test_a_missing_source_is_one_clear_error(tmp_path: Path, source_run: RunDir,
     assert "train.init_from" in out.stderr and expected in out.stderr, out.stderr
 
 
+@pytest.mark.parametrize("damage", ["truncated", "no_actor"])
+def test_a_damaged_source_checkpoint_is_one_line_and_leaves_no_run_folder(
+        tmp_path: Path, source_run: RunDir, damage: str) -> None:
+    copy = tmp_path / "shared" / source_run.path.name
+    shutil.copytree(source_run.path, copy)
+    policy = RunDir(copy).checkpoint(4) / "policy.pt"
+    if damage == "truncated":
+        policy.write_bytes(policy.read_bytes()[:200])
+    else:
+        torch.save({"critic_state_dict": {}, "iter": 4}, policy)
+    out = _lapp("train", "plane", "--init-from", f"{copy}:4", *_small_sets(tmp_path / "runs"))
+    assert out.returncode == 2 and "Traceback" not in out.stderr + out.stdout
+    lines = [line for line in (out.stderr + out.stdout).splitlines() if line.strip()]
+    assert len(lines) == 1 and "policy.pt" in lines[0], lines
+    assert ("truncated, damaged" if damage == "truncated" else "no 'actor_state_dict'") in lines[0]
+    assert not (tmp_path / "runs").exists()
+
+
 def test_init_from_and_resume_together_are_refused(tmp_path: Path, source_run: RunDir) -> None:
     out = _lapp("train", "--resume", str(source_run.path), "--init-from", str(source_run.path))
     assert out.returncode == 2 and "--init-from: starts a new run" in out.stderr, out.stderr
@@ -133,6 +152,11 @@ def test_layouts_are_compared_term_by_term() -> None:
     assert layout_differences(plane, dropped, critic=False) == [
         "sim.control.action_scale is 0.25 in the source, 0.5 here (the 12 actions would mean other joint targets)",
         "observation.policy terms differ (the source also has base_lin_vel)"]
+    crouched = load_task(TASKS / "plane.toml", ["sim.init.default_joint_pos.calf=-1.6", "sim.control.clip_actions=5"])
+    assert layout_differences(plane, crouched, critic=False) == [
+        "sim.control.clip_actions is 100 in the source, 5 here",
+        "sim.init.default_joint_pos differs for FL_calf_joint, FR_calf_joint, RL_calf_joint, RR_calf_joint "
+        "(actions and joint_pos_rel are offsets from it)"]
     critic_only = load_task(TASKS / "plane.toml", ["ppo.critic_hidden=[64]"])
     assert layout_differences(plane, critic_only, critic=False) == []
     assert layout_differences(plane, critic_only, critic=True) == [

@@ -96,6 +96,13 @@ def layout_differences(source: TaskSpec, target: TaskSpec, critic: bool) -> list
     if scale_a != scale_b:
         out.append(f"sim.control.action_scale is {scale_a:g} in the source, {scale_b:g} here "
                    f"(the {actions} actions would mean other joint targets)")
+    clip_a, clip_b = source.sim.control.clip_actions, target.sim.control.clip_actions
+    if clip_a != clip_b:
+        out.append(f"sim.control.clip_actions is {clip_a:g} in the source, {clip_b:g} here")
+    moved = _moved_joints(source, target)
+    if moved:  # joint targets and joint_pos_rel are both offsets from the default pose
+        out.append(f"sim.init.default_joint_pos differs for {', '.join(moved)} (actions and joint_pos_rel are "
+                   "offsets from it)")
     pairs = [("observation.policy", source.observation.policy, target.observation.policy)]
     if critic:
         pairs.append(("observation.critic", source.observation.critic or source.observation.policy,
@@ -112,11 +119,33 @@ def layout_differences(source: TaskSpec, target: TaskSpec, critic: bool) -> list
     return out
 
 
+def _moved_joints(source: TaskSpec, target: TaskSpec) -> list[str]:
+    """The joints whose default angle (the robot's, with each spec's overrides) differs between the specs."""
+    from lapp_backends.robots import default_joint_angles, resolve_robot
+
+    robot = resolve_robot(target.sim.robot)
+    there = default_joint_angles(robot, source.sim.init.default_joint_pos)
+    here = default_joint_angles(robot, target.sim.init.default_joint_pos)
+    return [joint for joint in robot.joint_names if abs(there[joint] - here[joint]) > 1e-9]
+
+
 def check_fits(source: InitSource, target: TaskSpec) -> None:
     """SpecError naming every layout difference (exit 2 in the CLI), before any run folder is created."""
     diffs = layout_differences(source.spec, target, target.train.init_critic)
     if diffs:
         raise SpecError(None, KEY, f"the policy of {source.recorded} does not fit this task: " + "; ".join(diffs))
+
+
+def check_readable(source: InitSource, critic: bool) -> None:
+    """SpecError unless the source's policy file loads safely and holds the networks a warm start copies:
+    checked before the new run's folder exists, so a damaged file leaves no empty run behind."""
+    from lapp_cli.io import load_tensors
+
+    path = source.checkpoint / "policy.pt"
+    saved = load_tensors(path, "policy checkpoint")
+    for key in ("actor_state_dict",) + (("critic_state_dict",) if critic else ()):
+        if not isinstance(saved.get(key), dict):
+            raise SpecError(path, None, f"not an rsl_rl policy checkpoint (no {key!r})")
 
 
 def load_initial_weights(runner: Any, source: InitSource, critic: bool) -> None:

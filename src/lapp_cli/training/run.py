@@ -65,11 +65,13 @@ def check_labeller_ready(spec: TaskSpec) -> None:
 
 def resolve_init_source(spec: TaskSpec) -> str:
     """``train.init_from`` as the folder and checkpoint it names now (``latest`` moves on as the source trains),
-    after checking that the source's networks fit this task (a SpecError names each difference)."""
-    from lapp_cli.training.init_from import check_fits, find_source
+    after checking that the source's networks fit this task (a SpecError names each difference) and that its
+    policy file is readable."""
+    from lapp_cli.training.init_from import check_fits, check_readable, find_source
 
     source = find_source(str(spec.train.init_from), root=spec.train.run_dir)
     check_fits(source, spec)
+    check_readable(source, spec.train.init_critic)
     return source.recorded
 
 
