@@ -233,6 +233,10 @@ def test_the_report_aggregates_seeds_and_the_time_to_criterion_exactly(tmp_path:
     assert "| plane | slow | 3 | 30 | 0.263 ± 0.16 | 1/3 | not reached | not reached | not reached |" in table
     out = lapp("report", str(sweep.path), "--out", str(tmp_path / "report"))
     assert out.returncode == 0, out.stderr
+    # --metric takes the eval's group names as the sweep file's [eval] does: velocity_tracking is its two rows
+    grouped = lapp("report", str(sweep.path), "--metric", "velocity_tracking", "--json")
+    assert grouped.returncode == 0, grouped.stderr
+    assert "velocity_error" in json.loads(grouped.stdout)["cells"][0]["checkpoints"][-1]["metrics"]
     assert (tmp_path / "report" / "curves.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "report" / "report.json").read_text())["cells"][0]["to_criterion"]["reached"] == 2
 

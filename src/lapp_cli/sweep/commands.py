@@ -110,13 +110,22 @@ def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str
     return 1 if "failed" in states else 0
 
 
+def metric_columns(metric: str) -> list[str]:
+    """``--metric a,b`` as the report's columns: an eval metric group (``velocity_tracking``, ``gait``) is the
+    rows ``lapp eval`` writes for it (``velocity_error``, ``forward_velocity``); any other name is itself."""
+    from lapp_cli.evaluation.metrics import rows
+
+    names = [m.strip() for m in metric.split(",") if m.strip()]
+    return list(dict.fromkeys(row.label for name in names for row in rows(name)))
+
+
 def run_report(folders: list[Path], console: Console, json_out: bool = False, out: Path | None = None,
                metric: str | None = None) -> int:
     from lapp_cli.sweep.report import curves, load_summary, markdown
 
     if not folders:
         raise SpecError(None, "SWEEP", "give one or more sweep folders")
-    names = [m.strip() for m in metric.split(",") if m.strip()] if metric else None
+    names = metric_columns(metric) if metric else None
     summary = load_summary(folders, names)
     table = markdown(summary)
     console.file.write(json.dumps(summary) + "\n" if json_out else table)
