@@ -50,16 +50,35 @@ def update_feet_air(state: dict[str, Tensor], last_contact: Tensor, dt: float) -
     last_contact.copy_(contact)
 
 
-def update_previous_step_entries(state: dict[str, Tensor], last_joint_vel: Tensor, last_contact: Tensor,
-                                 dt: float) -> None:
+@dataclass
+class StepHistory:
+    """What the bookkeeping keeps of the previous step beside the named state, per env."""
+
+    last_joint_vel: Tensor  # (n, joints)
+    last_contact: Tensor  # (n, feet) bool
+    landed: Tensor  # (n,) bool: a foot has touched the ground since the episode began
+
+    @classmethod
+    def zeros(cls, n: int, joints: int, feet: int, device: Any = "cpu") -> StepHistory:
+        return cls(torch.zeros((n, joints), dtype=torch.float32, device=device),
+                   torch.zeros((n, feet), dtype=torch.bool, device=device),
+                   torch.zeros(n, dtype=torch.bool, device=device))
+
+
+def update_previous_step_entries(state: dict[str, Tensor], history: StepHistory, dt: float) -> None:
     """joint_acc, touch-downs / air times and base_height_max: the entries that need the previous step."""
     if "joint_acc" in state:
-        torch.sub(state["joint_vel"], last_joint_vel, out=state["joint_acc"])
+        torch.sub(state["joint_vel"], history.last_joint_vel, out=state["joint_acc"])
         state["joint_acc"].div_(dt)
     if "feet_air_time" in state:  # with feet_contacts, feet_touchdown and feet_last_air_time (the family's needs)
-        update_feet_air(state, last_contact, dt)
+        update_feet_air(state, history.last_contact, dt)
+    if "feet_contacts" in state:
+        history.landed |= (state["feet_contacts"] > 0).any(dim=1)
     if "base_height_max" in state:
-        torch.maximum(state["base_height_max"], state["base_height"], out=state["base_height_max"])
+        # The drop from the spawn height (0.42 m over a 0.3 m stance; up to 1 m in the air starts) is not a
+        # jump: the running maximum starts at the landing and is 0 before it.
+        peak = torch.maximum(state["base_height_max"], state["base_height"])
+        state["base_height_max"].copy_(torch.where(history.landed[:, None], peak, 0.0))
     if "base_pitch_unwrapped" in state:  # the step's turn about the lateral axis: no angle jumps in a roll
         state["base_pitch_unwrapped"][:, 0] += lateral_turn(state["last_projected_gravity"],
                                                             state["projected_gravity"], state["base_ang_vel"], dt)
@@ -159,23 +178,24 @@ def draw_joints(sim: SimSpec, streams: EnvStreams, rows: np.ndarray, default_pos
     return np.clip(default_pose * streams.uniform(rows, lo, hi, len(default_pose)), joint_lo, joint_hi)
 
 
-def start_episodes(state: dict[str, Tensor], rows: Tensor, last_joint_vel: Tensor, last_contact: Tensor) -> None:
+def start_episodes(state: dict[str, Tensor], rows: Tensor, history: StepHistory) -> None:
     """Clear the history entries of freshly reset envs (after their state was read); ``rows`` on the device."""
     for name in ("actions", "last_actions", "joint_acc", "feet_air_time", "feet_last_air_time",
                  "feet_touchdown", "time"):
         if name in state:
             state[name][rows] = 0.0
     if "base_height_max" in state:
-        state["base_height_max"][rows] = state["base_height"][rows]
+        state["base_height_max"][rows] = 0.0  # until a foot touches the ground
     if "base_pitch_unwrapped" in state:  # before the previous-step copies: one of them is of it
         state["base_pitch_unwrapped"][rows, 0] = pitch_angle(state["projected_gravity"][rows])
     for name, source in PREVIOUS_STEP.items():
         if name in state:
             state[name][rows] = state[source][rows]
     if "joint_vel" in state:
-        last_joint_vel[rows] = state["joint_vel"][rows]
+        history.last_joint_vel[rows] = state["joint_vel"][rows]
     if "feet_contacts" in state:
-        last_contact[rows] = state["feet_contacts"][rows] > 0
+        history.last_contact[rows] = state["feet_contacts"][rows] > 0
+    history.landed[rows] = False
 
 
 PREVIOUS_STEP = {"last_base_rpy": "base_rpy", "last_projected_gravity": "projected_gravity",  # entry: source
@@ -353,8 +373,7 @@ class BackendCore:
             name: np.zeros((n, *self.family[name].shape), dtype=np.float32) for name in self._kept}
         self.state = {k: torch.from_numpy(v) for k, v in self._np.items()}
         self.episode_step = torch.zeros(n, dtype=torch.int64, device=dev)
-        self._last_joint_vel = torch.zeros((n, self.num_actions), dtype=torch.float32, device=dev)
-        self._last_contact = torch.zeros((n, len(self.robot.feet)), dtype=torch.bool, device=dev)
+        self._history = StepHistory.zeros(n, self.num_actions, len(self.robot.feet), dev)
 
     # ------------------------------------------------------------------ protocol helpers
     def ground_height(self, x: Any, y: Any) -> Any:
@@ -366,14 +385,14 @@ class BackendCore:
     def _begin_step(self, actions: Any) -> None:
         """Store the actions and the previous step's entries; write the PD targets (float64, the simulator's)."""
         c = self.sim.control
-        begin_step(self.state, actions, c, self._last_joint_vel)
+        begin_step(self.state, actions, c, self._history.last_joint_vel)
         np.multiply(self._np["actions"], c.action_scale, out=self._target)
         self._target += self.default_joint_pos
 
     def _finish_step(self, failed: np.ndarray) -> StepResult:
         """Bookkeeping of the previous-step entries, then terminations, time-outs and command resampling."""
         s, dt = self.state, self.dt
-        update_previous_step_entries(s, self._last_joint_vel, self._last_contact, dt)
+        update_previous_step_entries(s, self._history, dt)
         self.episode_step += 1
         if "time" in s:
             s["time"][:, 0] = self.episode_step.double() * dt
@@ -383,7 +402,7 @@ class BackendCore:
     def _start_episodes(self, rows: np.ndarray) -> None:
         """After the fresh episodes' state was read: clear their history, draw their commands."""
         idx = torch.from_numpy(rows.astype(np.int64)).to(self.device)
-        start_episodes(self.state, idx, self._last_joint_vel, self._last_contact)
+        start_episodes(self.state, idx, self._history)
         self.episode_step[idx] = 0
         self._sample_commands(idx)
 

@@ -474,4 +474,6 @@ def test_flight_bookkeeping(make: Callable[..., Any]) -> None:
             assert s["feet_air_time"][env, foot] == 0
     assert (first > 0).all()  # every foot landed
     assert (first * dt > math.sqrt(2 * 0.25 / 9.81)).all()  # at least the time to fall the last ~0.25 m
-    assert (s["base_height_max"][:, 0] >= 0.7 - 1e-5).all()
+    # the fall from the 0.7 m air start is no jump: the highest point counts from the landing on
+    assert (s["base_height_max"][:, 0] < 0.55).all()
+    assert (s["base_height_max"][:, 0] >= s["base_height"][:, 0] - 1e-6).all()

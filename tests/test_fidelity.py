@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from lapp_backends.common import start_episodes, update_previous_step_entries
+from lapp_backends.common import StepHistory, start_episodes, update_previous_step_entries
 
 from lapp_cli.prompts import PromptBuilder, template_path, template_problems
 from lapp_cli.spec import load_task
@@ -74,11 +74,12 @@ def test_the_unwrapped_pitch_counts_on_through_a_full_backward_flip() -> None:
         return torch.tensor([math.sin(pitch), 0.0, -math.cos(pitch)]).repeat(n, 1)
 
     state["projected_gravity"][:] = gravity(0.1)
-    start_episodes(state, torch.arange(n), torch.zeros(n, 12), torch.zeros(n, 4, dtype=torch.bool))
+    history = StepHistory.zeros(n, 12, 4)
+    start_episodes(state, torch.arange(n), history)
     for k in range(1, steps + 1):
         state["last_projected_gravity"].copy_(state["projected_gravity"])  # as begin_step keeps it
         state["projected_gravity"][:] = gravity(0.1 + rate * k)
-        update_previous_step_entries(state, torch.zeros(n, 12), torch.zeros(n, 4, dtype=torch.bool), 0.02)
+        update_previous_step_entries(state, history, 0.02)
     torch.testing.assert_close(state["base_pitch_unwrapped"][:, 0], torch.full((n,), 0.1 - 2 * math.pi))
 
 

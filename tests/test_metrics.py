@@ -107,7 +107,7 @@ def test_velocity_metrics():
     np.testing.assert_allclose(metric("yaw_rate_abs", base_ang_vel=ang), [1.0, 0.0])
 
 
-@covers("height_error", "attitude_error", "upright", "max_height")
+@covers("height_error", "attitude_error", "upright", "max_height", "jump_height")
 def test_posture_metrics():
     h = batch([[0.30], [0.40], [0.34], [0.20]])
     np.testing.assert_allclose(metric("height_error", base_height=h), [(0.04 + 0.06 + 0 + 0.14) / 4],
@@ -115,6 +115,8 @@ def test_posture_metrics():
     np.testing.assert_allclose(metric("height_error", base_height=h, target=0.3),
                                [(0 + 0.1 + 0.04 + 0.1) / 4], atol=1e-7)
     np.testing.assert_allclose(metric("max_height", base_height=h), [0.4], rtol=1e-6)
+    peak = batch([[0.0], [0.0], [0.30], [0.37], [0.37]])  # base_height_max: 0 until the landing
+    np.testing.assert_allclose(metric("jump_height", base_height_max=peak), [0.37], rtol=1e-6)
     rpy = batch([[0.1, -0.2, 3.0], [-0.3, 0.0, -3.0]])  # yaw does not count
     np.testing.assert_allclose(metric("attitude_error", base_rpy=rpy), [0.3], rtol=1e-6)
     tilt = np.radians([0, 30, 40, 90, 180])  # pitch angles; gravity z = -cos

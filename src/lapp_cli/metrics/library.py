@@ -160,6 +160,13 @@ def max_height(seg: Segment, dt: float) -> np.ndarray:
     return _component(seg, "base_height", 0).max(axis=1)
 
 
+@METRICS.register(requires=("base_height_max",))
+def jump_height(seg: Segment, dt: float) -> np.ndarray:
+    """Highest base height above the terrain since a foot first touched the ground, m: over a whole episode
+    the jump, where ``max_height`` also counts the drop from the spawn (0 if the feet never touched)."""
+    return _component(seg, "base_height_max", 0).max(axis=1)
+
+
 def unwrapped_pitch(projected_gravity: np.ndarray) -> np.ndarray:
     """(..., T, 3) -> (..., T) pitch in rad, continuous over full turns, for plots of a flip.
 
