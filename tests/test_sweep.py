@@ -19,7 +19,7 @@ import pytest
 
 from lapp_cli.spec import load_task
 from lapp_cli.sweep.report import load_summary, markdown
-from lapp_cli.sweep.runner import cost_share, schedule
+from lapp_cli.sweep.runner import checkpoint_points, cost_share, schedule
 from lapp_cli.sweep.spec import load_sweep
 from lapp_cli.sweep.trials import SweepDir, Trial, expand
 
@@ -134,12 +134,16 @@ def test_a_killed_sweep_resumes_its_trials_from_their_checkpoints(tmp_path: Path
         time.sleep(0.1)
     sweep = SweepDir(folder)
     killed = sweep.load("plane-ppo-s0")
-    assert killed.state == "training"
+    assert killed.state == "training" and killed.sessions[-1][1] is None
+    (run,) = first.glob("*/*/spec.toml")
+    last_saved = checkpoint_points(run.parent)[-1].saved
     out = lapp("sweep", str(path), "--dir", str(folder))
     assert out.returncode == 0, out.stdout + out.stderr
     resumed = sweep.load("plane-ppo-s0")
-    (run,) = first.glob("*/*/spec.toml")  # the same run, continued: no second run folder
+    assert list(first.glob("*/*/spec.toml")) == [run]  # the same run, continued: no second run folder
     assert resumed.run == str(run.parent) and len(resumed.sessions) == 2
+    # the killed session ends at its last checkpoint: the time between the sessions is not training time
+    assert resumed.sessions[0][1] == last_saved <= resumed.sessions[1][0]
     assert [r["iteration"] for r in sweep.load_eval("plane-ppo-s0")] == [2, 4, 6]
     assert sweep.load("plane-ppo-s1").state == "evaluated"
 

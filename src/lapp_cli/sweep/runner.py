@@ -162,6 +162,16 @@ def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
         sweep.save_eval(trial.id, rows)
 
 
+def close_killed_session(trial: Trial) -> None:
+    """End a training session that a killed sweep left open at its run's newest checkpoint (the start when it
+    saved none): what came after that was lost, and the time until the next session is not training time."""
+    if not trial.sessions or trial.sessions[-1][1] is not None:
+        return
+    start = float(trial.sessions[-1][0])  # type: ignore[arg-type]
+    points = checkpoint_points(Path(trial.run)) if trial.run is not None and Path(trial.run).is_dir() else []
+    trial.sessions[-1][1] = max([start, *(p.saved for p in points)])
+
+
 def run_trial(sweep_path: str, trial_id: str, spec_json: str, cost_cap: float | None) -> dict[str, Any]:
     """Train (or resume) then evaluate one trial; returns its final state.  Runs in a pool thread or a Ray
     worker, so it takes plain arguments and keeps everything it learns in the trial's folder."""
@@ -173,6 +183,7 @@ def run_trial(sweep_path: str, trial_id: str, spec_json: str, cost_cap: float | 
         if trial.state in ("pending", "training", "stopped", "failed"):
             run_root = sweep.trial_dir(trial.id) / "runs"
             trial.run = trial.run or _newest_run(run_root)  # a trial killed before it saved its folder's name
+            close_killed_session(trial)
             trial.state, trial.error = "training", None
             trial.sessions.append([time.time(), None])
             sweep.save(trial)
