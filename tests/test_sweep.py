@@ -393,3 +393,18 @@ def test_set_overrides_sweep_keys_and_a_warm_start_sweep_refuses_to_run_without_
     assert "sweep.init_from" in refused.stderr and "--set" in refused.stderr
     bad = lapp("sweep", str(ROOT / "experiments" / "plane.toml"), "--dry-run", "--set", "sweep.iterationz=7")
     assert bad.returncode == 2 and "sweep.iterationz" in bad.stderr and "unknown key" in bad.stderr
+
+
+def test_only_runs_the_named_settings_and_seeds_and_refuses_a_name_the_sweep_lacks() -> None:
+    labels = str(ROOT / "experiments" / "labels.toml")
+    out = lapp("sweep", labels, "--dry-run", "--only", "third_uniform_noisy,third_disagreement_noisy")
+    assert out.returncode == 0, out.stderr
+    ids = [line.split(":")[0].strip() for line in out.stdout.splitlines() if ": train plane" in line]
+    assert ids == [f"plane-{s}-s{seed}" for s in ("third_uniform_noisy", "third_disagreement_noisy")
+                   for seed in (0, 1, 2)]
+    out = lapp("sweep", labels, "--dry-run", "--only", "every_pair,s1")
+    assert [line.split(":")[0].strip() for line in out.stdout.splitlines() if ": train plane" in line] == [
+        "plane-every_pair-s1"]
+    bad = lapp("sweep", labels, "--dry-run", "--only", "third_unifrom")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert "--only" in bad.stderr and "'third_unifrom'" in bad.stderr and "third_uniform" in bad.stderr

@@ -339,12 +339,14 @@ def sweep(
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override a key of the sweep file, KEY=VALUE "
                                                    "(TOML value), e.g. 'sweep.init_from=\"runs/plane/RUN\"'; "
                                                    "repeatable.")] = None,
+    only: Annotated[str | None, typer.Option(help="Only these trials, as a,b: settings, tasks, seeds (s0) or "
+                                             "trial ids; the others wait for a later run.")] = None,
 ) -> None:
     """Train and evaluate every trial of a sweep: locally in a process pool or on a Ray cluster; resumable."""
     from lapp_cli.sweep.commands import run_sweep
 
     raise typer.Exit(run_sweep(file, _console(), folder=dir_, ray=ray, parallel=parallel, dry_run=dry_run,
-                               overrides=set_ or []))
+                               overrides=set_ or [], only=only))
 
 
 @app.command()

@@ -49,6 +49,27 @@ def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
         raise SpecError.many(problems)
 
 
+def select(trials: list[Trial], only: str | None) -> list[Trial]:
+    """The trials ``--only a,b`` names, by setting, task (file stem), seed (``s1``) or trial id; a trial is
+    kept when each kind of name given matches it (``--only third_uniform,s0`` is that setting's seed 0)."""
+    if not only:
+        return trials
+    names = {n.strip() for n in only.split(",") if n.strip()}
+    kinds = {"setting": {t.setting for t in trials}, "task": {Path(t.task).stem for t in trials},
+             "seed": {f"s{t.seed}" for t in trials}, "id": {t.id for t in trials}}
+    unknown = sorted(n for n in names if not any(n in known for known in kinds.values()))
+    if unknown:
+        raise SpecError(None, "--only", f"{unknown[0]!r} is no setting, task, seed (s0) or trial id of this sweep; "
+                        f"settings: {', '.join(sorted(kinds['setting']))}")
+    asked = {kind: names & known for kind, known in kinds.items() if names & known}
+
+    def keep(trial: Trial) -> bool:
+        values = {"setting": trial.setting, "task": Path(trial.task).stem, "seed": f"s{trial.seed}", "id": trial.id}
+        return all(values[kind] in wanted for kind, wanted in asked.items())
+
+    return [t for t in trials if keep(t)]
+
+
 def resolve_source(spec: SweepSpec, file: Path) -> None:
     """Every trial warm-starts from the same checkpoint, chosen once: ``latest`` and a run without a
     checkpoint become an absolute folder and its checkpoint number."""
@@ -65,12 +86,13 @@ def resolve_source(spec: SweepSpec, file: Path) -> None:
 
 
 def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str | None = None,
-              parallel: int | None = None, dry_run: bool = False, overrides: list[str] | None = None) -> int:
+              parallel: int | None = None, dry_run: bool = False, overrides: list[str] | None = None,
+              only: str | None = None) -> int:
     spec = load_sweep(file, overrides)
     if parallel is not None:
         spec.sweep.parallel = parallel
     resolve_source(spec, file)
-    trials = expand(spec)
+    trials = select(expand(spec), only)
     check_trials(spec, trials, file)
     folder = folder or Path("sweeps") / str(spec.sweep.name)
     sweep = SweepDir(folder)
