@@ -2,8 +2,9 @@
 
 * ``BackendCore``: the constants, the named state (allocated from the robot family's schema), commands,
   pushes and the named-state fills: the legged family's from a ``RawReadout``, the articulated family's
-  (any fixed-base robot) from a ``JointReadout`` by each entry's declared ``source``.  Readouts and fills are
-  numpy: they meet the CPU simulators' arrays, and ``state`` wraps those arrays without copies.
+  (any fixed-base robot) from a ``JointReadout`` by each entry's declared ``source``.  The legged fill takes
+  numpy arrays or torch tensors alike: the CPU simulators' host arrays, which ``state`` wraps without copies,
+  or a device backend's tensors (``fills_on_device``: warp), filled into ``state`` on that device.
 * The bookkeeping (episode history, touch-downs, terminations, time-outs) is torch on the backend's
   ``device``, working on ``state`` in place; each history entry is kept where the family has it.
 * Spawns are drawn in numpy from the per-env random streams, the same draws on every backend.
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 from lapp_backends.base import StepResult
 from lapp_backends.robots import default_joint_angles
-from lapp_backends.rotations import flip_rpy, from_pitch, gravity_in_body, rotate, rotate_inverse, rpy
+from lapp_backends.rotations import flip_rpy, from_pitch, gravity_in_body, namespace, rotate, rotate_inverse, rpy
 
 from lapp_cli.spec.models import TERMINATION_READS
 
@@ -216,11 +217,19 @@ def begin_step(state: dict[str, Tensor], actions: Tensor, control: ControlSpec, 
 
 
 def finish_step(state: dict[str, Tensor], failed: Tensor, termination: TerminationSpec, episode_step: Tensor,
-                max_episode_length: int, resample_steps: int, sample_commands: Callable[[Tensor], None]) -> StepResult:
+                max_episode_length: int, resample_steps: int, sample_commands: Callable[[Tensor], None],
+                on_device: bool = False) -> StepResult:
     """Terminations, time-outs and command resampling at the end of a policy step; invalid physics
-    (``failed``) terminates those envs and is zeroed so rewards and observations stay finite until reset."""
-    nan_resets = int(failed.sum())
-    if nan_resets:
+    (``failed``) terminates those envs and is zeroed so rewards and observations stay finite until reset.
+    ``nan_resets`` is an int, or a 0-d tensor for a state filled ``on_device``."""
+    nan_resets: int | Tensor
+    if failed.device.type == "cpu" and not on_device:
+        nan_resets = int(failed.sum())  # free on the host, and most steps need no zeroing then
+        if nan_resets:
+            for tensor in state.values():
+                tensor.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+    else:  # a state filled on the device: asking whether any env failed would wait for the device
+        nan_resets = failed.sum()
         for tensor in state.values():
             tensor.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
     ended = terminated(termination, state) | failed
@@ -240,8 +249,29 @@ def ground_height_tensor(terrain: Terrain, x: Any, y: Any) -> Any:
 MAX_SPEED = 500.0  # m/s or rad/s: any velocity beyond is an exploded simulation
 
 
-def norm3(v: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
+def norm3(v: Any) -> Any:
+    """Euclidean norms over the last axis (numpy or torch)."""
+    if isinstance(v, np.ndarray):
+        return np.sqrt(np.einsum("...i,...i->...", v, v))
+    return torch.linalg.vector_norm(v, dim=-1)
+
+
+def like(reference: Any, value: Any) -> Any:
+    """``value`` (numpy or a number) as an array of ``reference``'s kind: itself for numpy, a tensor of the
+    reference's dtype on its device for torch (what host-drawn spawns and kicks need on a device)."""
+    if isinstance(reference, np.ndarray):
+        return value
+    return torch.as_tensor(value, dtype=reference.dtype, device=reference.device)
+
+
+@dataclass(frozen=True)
+class FillConstants:
+    """The per-joint and per-foot constants of the fills, in one array kind, dtype and device."""
+
+    default_joint_pos: Any
+    soft_lo: Any
+    soft_hi: Any
+    foot_radius: Any
 
 
 def default_pose(robot: Robot, overrides: dict[str, float]) -> np.ndarray:
@@ -324,6 +354,7 @@ class BackendCore:
     """
 
     device = "cpu"  # the CPU backends' named state: float32 tensors wrapping the numpy arrays (no copies)
+    fills_on_device = False  # True: the readout is torch on ``device`` and the fill writes ``state`` there
     num_envs: int
     num_actions: int
     dt: float
@@ -369,9 +400,17 @@ class BackendCore:
         """The named state as numpy arrays the simulator readout fills (``_np``) and the torch tensors on
         ``device`` that share their memory (``state``); the bookkeeping works on the tensors."""
         n, dev = self.num_envs, self.device
-        self._np: dict[str, np.ndarray] = {
-            name: np.zeros((n, *self.family[name].shape), dtype=np.float32) for name in self._kept}
-        self.state = {k: torch.from_numpy(v) for k, v in self._np.items()}
+        if self.fills_on_device:
+            self.state = {name: torch.zeros((n, *self.family[name].shape), dtype=torch.float32, device=dev)
+                          for name in self._kept}
+            self._fill_target: dict[str, Any] = self.state
+        else:
+            self._np: dict[str, np.ndarray] = {
+                name: np.zeros((n, *self.family[name].shape), dtype=np.float32) for name in self._kept}
+            self.state = {k: torch.from_numpy(v) for k, v in self._np.items()}
+            self._fill_target = self._np
+        self._host_constants = FillConstants(self.default_joint_pos, self._soft_lo, self._soft_hi, self._foot_radius)
+        self._device_constants: dict[tuple[Any, Any], FillConstants] = {}
         self.episode_step = torch.zeros(n, dtype=torch.int64, device=dev)
         self._history = StepHistory.zeros(n, self.num_actions, len(self.robot.feet), dev)
 
@@ -386,18 +425,19 @@ class BackendCore:
         """Store the actions and the previous step's entries; write the PD targets (float64, the simulator's)."""
         c = self.sim.control
         begin_step(self.state, actions, c, self._history.last_joint_vel)
-        np.multiply(self._np["actions"], c.action_scale, out=self._target)
-        self._target += self.default_joint_pos
+        a = self._fill_target["actions"]
+        self._target[:] = a * c.action_scale + self._constants(a).default_joint_pos
 
-    def _finish_step(self, failed: np.ndarray) -> StepResult:
+    def _finish_step(self, failed: np.ndarray | Tensor) -> StepResult:
         """Bookkeeping of the previous-step entries, then terminations, time-outs and command resampling."""
         s, dt = self.state, self.dt
         update_previous_step_entries(s, self._history, dt)
         self.episode_step += 1
         if "time" in s:
             s["time"][:, 0] = self.episode_step.double() * dt
-        return finish_step(s, torch.from_numpy(failed).to(self.device), self.sim.termination, self.episode_step,
-                           self.max_episode_length, self._resample_steps, self._sample_commands)
+        failed_rows = failed if isinstance(failed, torch.Tensor) else torch.from_numpy(failed).to(self.device)
+        return finish_step(s, failed_rows, self.sim.termination, self.episode_step, self.max_episode_length,
+                           self._resample_steps, self._sample_commands, on_device=self.fills_on_device)
 
     def _start_episodes(self, rows: np.ndarray) -> None:
         """After the fresh episodes' state was read: clear their history, draw their commands."""
@@ -447,16 +487,35 @@ class BackendCore:
         return {name: self._streams.uniform(rows, lo, hi, 3) for name, (lo, hi) in self._entity_range.items()}
 
     # ------------------------------------------------------------------ the named-state fills
-    def _joint_entry(self, source: str, q: np.ndarray, qd: np.ndarray, torques: np.ndarray) -> np.ndarray | None:
+    def _constants(self, reference: Any) -> FillConstants:
+        """The fill constants in ``reference``'s kind (numpy, or a tensor's dtype and device; kept once made)."""
+        if isinstance(reference, np.ndarray):
+            return self._host_constants
+        key = (reference.device, reference.dtype)
+        if key not in self._device_constants:
+            host = self._host_constants
+            self._device_constants[key] = FillConstants(*(like(reference, getattr(host, f)) for f in
+                                                          ("default_joint_pos", "soft_lo", "soft_hi", "foot_radius")))
+        return self._device_constants[key]
+
+    def _ground(self, x: Any, y: Any) -> Any:
+        """Ground height under world points, in the kind of ``x`` (a flat ground needs no host trip)."""
+        if self.terrain.flat:
+            return x * 0.0
+        return self.terrain.height(x, y) if isinstance(x, np.ndarray) else ground_height_tensor(self.terrain, x, y)
+
+    def _joint_entry(self, source: str, q: Any, qd: Any, torques: Any) -> Any:
         """A joint-space entry of either fill, by its source name (None: not a joint-space source)."""
         if source == "joint_pos":
             return q
         if source == "joint_vel":
             return qd
+        c = self._constants(q)
         if source == "joint_pos_rel":
-            return q - self.default_joint_pos
+            return q - c.default_joint_pos
         if source == "joint_limit_violation":
-            return np.maximum(self._soft_lo - q, 0.0) + np.maximum(q - self._soft_hi, 0.0)
+            xp = namespace(q)
+            return xp.clip(c.soft_lo - q, 0.0, None) + xp.clip(q - c.soft_hi, 0.0, None)
         if source == "torques":
             return torques
         return None
@@ -476,12 +535,17 @@ class BackendCore:
 
     def _fill(self, rows: np.ndarray | slice, raw: RawReadout) -> None:
         """The legged fill: the instantaneous entries of the state for ``rows`` from the simulator's raw
-        readout; entries the task does not read (not allocated) are not computed."""
-        s, quat, pos = self._np, raw.base_quat, raw.base_pos
+        readout (numpy, or torch on the device for ``fills_on_device``); entries the task does not read (not
+        allocated) are not computed."""
+        s, quat, pos = self._fill_target, raw.base_quat, raw.base_pos
+        xp = namespace(quat)
+        if self.fills_on_device and isinstance(rows, np.ndarray):
+            rows = torch.from_numpy(rows.astype(np.int64)).to(self.device)
 
         def put(name: str, value: Callable[[], Any]) -> None:
             if name in s:
-                s[name][rows] = value()
+                v = value()
+                s[name][rows] = v if isinstance(v, np.ndarray) else v.to(s[name].dtype)
 
         put("base_pos", lambda: pos)
         put("base_lin_vel_world", lambda: raw.lin_vel_world)
@@ -492,7 +556,7 @@ class BackendCore:
         put("base_rpy", lambda: rpy(quat))
         put("base_flip_rpy", lambda: flip_rpy(quat))
         if "ground_height" in s or "base_height" in s:
-            ground = self.terrain.height(pos[:, 0], pos[:, 1])
+            ground = self._ground(pos[:, 0], pos[:, 1])
             put("ground_height", lambda: ground[:, None])
             put("base_height", lambda: (pos[:, 2] - ground)[:, None])
 
@@ -501,19 +565,19 @@ class BackendCore:
         contact = foot > c.foot_force
         put("feet_contact_forces", lambda: raw.foot_force)
         put("feet_contacts", lambda: contact)
-        r, foot_pos, foot_vel, foot_ang = self._foot_radius, raw.foot_pos, raw.foot_vel, raw.foot_ang
-        put("feet_heights", lambda: foot_pos[:, :, 2] - r - self.terrain.height(foot_pos[:, :, 0], foot_pos[:, :, 1]))
+        r, foot_pos, foot_vel, foot_ang = self._constants(pos).foot_radius, raw.foot_pos, raw.foot_vel, raw.foot_ang
+        put("feet_heights", lambda: foot_pos[:, :, 2] - r - self._ground(foot_pos[:, :, 0], foot_pos[:, :, 1]))
         # velocity of the sphere's lowest point: v + w x (0, 0, -r)
-        put("feet_slip_speed", lambda: np.hypot(foot_vel[:, :, 0] - r * foot_ang[:, :, 1],
+        put("feet_slip_speed", lambda: xp.hypot(foot_vel[:, :, 0] - r * foot_ang[:, :, 1],
                                                 foot_vel[:, :, 1] + r * foot_ang[:, :, 0]) * contact)
         for name in ("joint_pos", "joint_vel", "joint_pos_rel", "joint_limit_violation", "torques"):
             put(name, lambda name=name: self._joint_entry(name, raw.q, raw.qd, raw.torques))  # type: ignore[misc]
-        put("base_contact", lambda: (norm3(raw.base_forces) > c.body_force).any(axis=1)[:, None])
+        put("base_contact", lambda: xp.any(norm3(raw.base_forces) > c.body_force, axis=1)[:, None])
 
-        def collisions() -> np.ndarray:
+        def collisions() -> Any:
             hit = norm3(raw.collision_forces) > c.collision_force
             if raw.collision_member is not None:
-                hit = (hit.astype(np.float32) @ raw.collision_member) > 0
-            return hit.sum(axis=1)[:, None]
+                hit = (xp.astype(hit, raw.collision_member.dtype) @ raw.collision_member) > 0
+            return xp.sum(xp.astype(hit, xp.float32), axis=1)[:, None]
 
         put("collisions", collisions)

@@ -1,57 +1,77 @@
-"""Vectorised quaternion helpers (numpy, MuJoCo order w x y z, body -> world)."""
+"""Vectorised quaternion helpers (MuJoCo order w x y z, body -> world).
+
+The readout helpers (``rotate`` ... ``flip_rpy``) take numpy arrays or torch tensors alike and answer in
+kind, so one definition serves the CPU simulators' host arrays and the warp backend's device tensors; the
+spawn helpers below them are numpy.
+"""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+from array_api_compat import numpy as np_namespace
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def namespace(x: Any) -> Any:
+    """The array-API namespace of ``x``: numpy's for numpy arrays, torch's for tensors (without importing
+    torch for the numpy ones)."""
+    if isinstance(x, np.ndarray):
+        return np_namespace
+    from array_api_compat import torch as torch_namespace
+
+    return torch_namespace
+
+
+def _cross(a: Any, b: Any) -> Any:
     # np.cross costs several axis moves per call; this is the same product, row by row
     ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
     bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
+    return namespace(a).stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
 
 
-def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+def rotate(q: Any, v: Any) -> Any:
     """q (n, 4) applied to v (n, 3): body-frame vectors in the world frame."""
     w, u = q[:, :1], q[:, 1:]
     t = 2.0 * _cross(u, v)
     return v + w * t + _cross(u, t)
 
 
-def rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+def rotate_inverse(q: Any, v: Any) -> Any:
     """World-frame vectors v (n, 3) in the body frame of q (n, 4)."""
     w, u = q[:, :1], q[:, 1:]
     t = 2.0 * _cross(u, v)
     return v - w * t + _cross(u, t)
 
 
-def gravity_in_body(q: np.ndarray) -> np.ndarray:
+def gravity_in_body(q: Any) -> Any:
     """The world's (0, 0, -1) in the body frame of q (n, 4): the third row of R, negated."""
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([2.0 * (w * y - x * z), -2.0 * (y * z + w * x), 2.0 * (x * x + y * y) - 1.0], axis=1)
+    return namespace(q).stack([2.0 * (w * y - x * z), -2.0 * (y * z + w * x), 2.0 * (x * x + y * y) - 1.0], axis=1)
 
 
-def rpy(q: np.ndarray) -> np.ndarray:
+def rpy(q: Any) -> Any:
     """Roll, pitch, yaw (ZYX Euler angles) of q (n, 4), (n, 3)."""
+    xp = namespace(q)
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=1)
+    roll = xp.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = xp.asin(xp.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = xp.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return xp.stack([roll, pitch, yaw], axis=1)
 
 
-def flip_rpy(q: np.ndarray) -> np.ndarray:
+def flip_rpy(q: Any) -> Any:
     """Roll, pitch, yaw (n, 3) of q (n, 4) as intrinsic z-x-y Euler angles: yaw, then roll, then pitch about
     the body y axis last.  Roll is the tilt of the body's lateral (y) axis out of the horizontal, yaw that
     axis' heading and pitch the turn about it on the whole circle (-pi, pi]; a flip about the body y axis
     moves the pitch alone, where the ZYX angles of ``rpy`` fold the pitch at 90 degrees and jump roll and
     yaw by pi.  Singular only with the lateral axis vertical (roll +-90 degrees)."""
+    xp = namespace(q)
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    roll = np.arcsin(np.clip(2.0 * (y * z + w * x), -1.0, 1.0))  # world z of the body y axis
-    pitch = np.arctan2(2.0 * (w * y - x * z), 1.0 - 2.0 * (x * x + y * y))  # -(world z of x), world z of z
-    yaw = np.arctan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (x * x + z * z))  # -(world x of y), world y of y
-    return np.stack([roll, pitch, yaw], axis=1)
+    roll = xp.asin(xp.clip(2.0 * (y * z + w * x), -1.0, 1.0))  # world z of the body y axis
+    pitch = xp.atan2(2.0 * (w * y - x * z), 1.0 - 2.0 * (x * x + y * y))  # -(world z of x), world z of z
+    yaw = xp.atan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (x * x + z * z))  # -(world x of y), world y of y
+    return xp.stack([roll, pitch, yaw], axis=1)
 
 
 def from_pitch(pitch: np.ndarray) -> np.ndarray:

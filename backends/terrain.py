@@ -101,6 +101,11 @@ class Terrain:
         object.__setattr__(self, "tile_boxes", self._group_boxes())
 
     @property
+    def flat(self) -> bool:
+        """No boxes and no height field: the ground is z = 0 everywhere."""
+        return not len(self.boxes) and self.hfield is None
+
+    @property
     def num_tiles(self) -> int:
         return self.rows * self.cols
 

@@ -2,10 +2,12 @@
 
 Three rates per env count, measured one after the other in one process on the same warp device:
 
-- raw: ``mjw.step`` called ``decimation`` times per policy step on the backend's own model and data, with
-  the PD targets written on the device (what the simulator alone can do);
+- raw: ``decimation`` calls of ``mjw.step`` per policy step, recorded once as a warp graph and replayed, on
+  the backend's own model and data, with the PD targets written on the device (what the simulator alone can
+  do);
 - env: ``TaskEnv.step`` of tasks/plane.toml on ``sim.backend = "warp"`` with random actions (physics, the
-  named state, the observation, the env reward, terminations and resets);
+  named state, the observation, the env reward, terminations and resets), with the step's graph (the
+  default) and with every kernel launched from Python (``sim.warp_graph = false``);
 - PPO: policy steps per second of whole PPO-baseline iterations (rollout + update), after a warm-up one.
 
 With a CUDA device: 1024, 4096 and 8192 envs (``--envs``), labelled "cuda". Without one, warp's CPU device
@@ -49,11 +51,13 @@ def raw_rate(env: TaskEnv, steps: int) -> float:
     targets = [wp.array((backend.default_joint_pos + 0.125 * rng.normal(size=(env.num_envs, 12))).astype(np.float32),
                         device=backend.wp_device) for _ in range(8)]
     wp.synchronize_device(backend.wp_device)
+    with wp.ScopedCapture(device=backend.wp_device) as capture:
+        for _ in range(backend.decimation):
+            backend._quietly(mjw.step, m, d)
     start = time.perf_counter()
     for k in range(steps):
         wp.copy(d.ctrl, targets[k % len(targets)])
-        for _ in range(backend.decimation):
-            backend._quietly(mjw.step, m, d)
+        wp.capture_launch(capture.graph)
     wp.synchronize_device(backend.wp_device)
     return steps * env.num_envs / (time.perf_counter() - start)
 
@@ -94,25 +98,29 @@ def main() -> None:
     label = "cuda" if cuda else "cpu (correctness only: no GPU here)"
     rows = []
     for n in args.envs:
-        with tempfile.TemporaryDirectory() as runs:
-            env = TaskEnv(spec_for(n, device, runs))
-            env_rate(env, 2)  # compile and warm up
-            raw = raw_rate(env, args.steps)
-            full = env_rate(env, args.steps)
-            env.close()
+        rates = {}
+        for graph in (False, True):
+            with tempfile.TemporaryDirectory() as runs:
+                env = TaskEnv(spec_for(n, device, runs, [f"sim.warp_graph={str(graph).lower()}"]))
+                env_rate(env, 2)  # compile, record the graph, warm up
+                if graph:
+                    rates["raw"] = raw_rate(env, args.steps)
+                rates["env" if graph else "env_launched"] = env_rate(env, args.steps)
+                env.close()
         ppo = ppo_rate(n, device, args.iterations)
-        rows.append({"envs": n, "raw": raw, "env": full, "ppo": ppo, "env_over_raw": full / raw})
+        rows.append({"envs": n, **rates, "ppo": ppo, "env_over_raw": rates["env"] / rates["raw"]})
     print(f"warp device: {label}")
-    print(f"{'envs':>6}{'raw steps/s':>14}{'env steps/s':>14}{'env/raw':>9}{'PPO steps/s':>14}")
+    print(f"{'envs':>6}{'raw steps/s':>14}{'env steps/s':>14}{'env/raw':>9}{'env, no graph':>15}{'PPO steps/s':>14}")
     for r in rows:
-        print(f"{r['envs']:>6}{r['raw']:>14,.0f}{r['env']:>14,.0f}{r['env_over_raw']:>9.2f}{r['ppo']:>14,.0f}")
+        print(f"{r['envs']:>6}{r['raw']:>14,.0f}{r['env']:>14,.0f}{r['env_over_raw']:>9.2f}"
+              f"{r['env_launched']:>15,.0f}{r['ppo']:>14,.0f}")
     at = next((r for r in rows if r["envs"] == 4096), None)
     if cuda and at is not None:
         print(f"goal env >= 0.8x raw at 4096 envs -> {'met' if at['env_over_raw'] >= 0.8 else 'NOT met'}; "
               f"goal >= 200k policy steps/s end to end -> {'met' if at['ppo'] >= 2e5 else 'NOT met'}")
     print(json.dumps({"benchmark": "gpu", "metrics": {
-        "device": label, **{f"{k}_{r['envs']}": round(r[k], 3) for r in rows for k in ("raw", "env", "ppo",
-                                                                                        "env_over_raw")}}}))
+        "device": label, **{f"{k}_{r['envs']}": round(r[k], 3) for r in rows
+                                                for k in ("raw", "env", "env_launched", "ppo", "env_over_raw")}}}))
 
 
 if __name__ == "__main__":

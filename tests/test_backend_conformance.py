@@ -190,30 +190,24 @@ class PybulletPoke(Poke):
 
 
 class WarpPoke(Poke):
-    """Through the backend's host arrays, pushed to the warp device after a write."""
+    """Through the backend's torch views of the warp arrays (the device arrays themselves)."""
 
     def joint_pos(self) -> np.ndarray:
-        return self.backend._qpos[:, 7:]
-
-    def _write(self) -> None:
-        self.backend._push_to_device(("qpos", "qvel"))
+        return self.backend._qpos[:, 7:].cpu().numpy()
 
     def break_env(self, env: int) -> None:
-        self.backend._qvel[env, 8] = np.nan
-        self._write()
+        self.backend._qvel[env, 8] = float("nan")
 
     def explode_env(self, env: int) -> None:
         self.backend._qvel[env, 0] = 1e6
-        self._write()
 
     def lay_on_back(self, env: int) -> None:
         b = self.backend
-        b._qpos[env, 2], b._qpos[env, 3:7] = 0.05, (0.0, 1.0, 0.0, 0.0)
-        b._qpos[env, 7:] = b.default_joint_pos
+        b._qpos[env, 2] = 0.05
+        b._qpos[env, 3:7] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+        b._qpos[env, 7:] = torch.as_tensor(b.default_joint_pos, dtype=b._qpos.dtype)
         b._qvel[env] = 0.0
-        self._write()
         b._quietly(b._mjw.forward, b.wmodel, b.wdata)
-        b._pull_from_device()
 
     def total_masses(self) -> np.ndarray:
         masses = self.backend.wmodel.body_mass.numpy()  # one row shared by all worlds, or one per world

@@ -9,6 +9,7 @@ import subprocess
 import numpy as np
 import pytest
 import torch
+from lapp_backends.common import like
 from lapp_backends.mujoco import MujocoBackend
 
 from lapp_cli.spec import SpecError, load_task
@@ -72,7 +73,7 @@ def _drop_off_the_platforms(backend) -> None:
     x, y = tiles[:, 0] + 1.9, tiles[:, 1] + 1.4  # the platform is 2 m square
     feet = [(dx, dy) for dx in (-0.2, 0.2) for dy in (-0.15, 0.15)]
     ground = np.max([terrain.height(x + dx, y + dy) for dx, dy in feet], axis=0)
-    backend._qpos[:, 0], backend._qpos[:, 1], backend._qpos[:, 2] = x, y, ground + 0.34
+    backend._qpos[:, 0:3] = like(backend._qpos, np.stack([x, y, ground + 0.34], axis=1))
     backend._qvel[:] = 0.0
     backend._settle(rows)
     backend._read(rows)
@@ -99,6 +100,62 @@ def test_a_robot_dropped_on_rough_ground_lands_as_on_the_mujoco_backend(kind: st
     assert ((wp["feet_contacts"] > 0.5) == (mj["feet_contacts"] > 0.5)).mean() >= 0.9
     assert wp["feet_contacts"].any()  # it landed on the terrain's geometry ...
     assert wp["feet_heights"].min() > -0.01  # ... where the height query says the ground is
+
+
+def test_the_named_state_is_filled_on_the_warp_device_without_a_host_copy_per_step() -> None:
+    from .test_device_path import HostCopyCounter
+
+    backend = WarpBackend(plane_sim("warp"))
+    assert backend.fills_on_device and all(t.device == torch.device(backend.device) for t in backend.state.values())
+    actions = [trot_action(k, backend.dt).repeat(ENVS, 1) for k in range(11)]
+    backend.step(actions[0])  # the first step compiles what it needs
+    counter = HostCopyCounter()
+    with counter:
+        for action in actions[1:]:
+            backend.step(action)
+    assert counter.total() == 0, dict(counter.calls)
+    # the state is a fill of the warp arrays themselves: the base position is qpos's, read on the device
+    torch.testing.assert_close(backend.state["base_pos"], backend._qpos[:, 0:3])
+    np.testing.assert_allclose(backend.state["base_pos"].numpy(), backend.wdata.qpos.numpy()[:, 0:3])
+
+
+class CountingWarp:
+    """``mujoco_warp`` with its calls counted: a replayed graph makes none."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner, self.calls = inner, 0
+
+    def __getattr__(self, name: str) -> object:
+        fn = getattr(self.inner, name)
+        if not callable(fn) or isinstance(fn, type):
+            return fn
+
+        def counted(*args: object, **kwargs: object) -> object:
+            self.calls += 1
+            return fn(*args, **kwargs)
+
+        return counted
+
+
+def test_a_recorded_step_graph_replays_the_same_physics_as_launching_every_kernel() -> None:
+    sim = plane_sim("warp", randomization=plane_sim().randomization.model_copy(update={"mass_scale": (0.9, 1.1)}))
+    launched, recorded = WarpBackend(sim.model_copy(update={"warp_graph": False})), WarpBackend(sim)
+    actions = [trot_action(k, launched.dt).repeat(ENVS, 1) for k in range(12)]
+    for backend in (launched, recorded):
+        backend.step(actions[0])
+        backend._mjw = CountingWarp(backend._mjw)
+    for k, action in enumerate(actions[1:], start=1):
+        if k == 6:  # a reset draws new masses into the per-world model rows the graph reads
+            for backend in (launched, recorded):
+                backend.reset(torch.tensor([1, 2]))
+        for backend in (launched, recorded):
+            backend.step(action)
+        for key in ("base_pos", "projected_gravity", "joint_pos", "joint_vel", "feet_contacts", "torques"):
+            torch.testing.assert_close(recorded.state[key], launched.state[key], rtol=1e-5, atol=1e-5, msg=key)
+    assert recorded._graph is not None
+    # launching every kernel calls mujoco_warp on every step; the replayed graph never does (only the reset)
+    assert launched._mjw.calls >= 11 * launched.decimation
+    assert recorded._mjw.calls < launched._mjw.calls / 3
 
 
 def test_what_warp_cannot_simulate_yet_is_one_spec_error_naming_the_key() -> None:

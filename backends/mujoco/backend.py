@@ -20,10 +20,10 @@ import mujoco
 import numpy as np
 import torch
 from lapp_backends.base import StepResult
-from lapp_backends.common import MAX_SPEED, BackendCore, RawReadout
+from lapp_backends.common import MAX_SPEED, BackendCore, RawReadout, like
 from lapp_backends.mujoco.model import compile_model, restitution_solref, sensor_index
 from lapp_backends.robots import resolve_robot
-from lapp_backends.rotations import rotate
+from lapp_backends.rotations import namespace, rotate
 from mujoco import batch as mj_batch
 
 if TYPE_CHECKING:
@@ -107,7 +107,7 @@ class MujocoBackend(BackendCore):
         super()._setup_state()
         n = self.num_envs
         self._warn_seen = np.zeros(n, dtype=np.int64)
-        self._target = np.zeros((n, self.num_actions))
+        self._target = self._ctrl  # the position actuators' targets: the step writes them in place
 
     # ------------------------------------------------------------------ protocol
     def reset(self, ids: torch.Tensor | np.ndarray | None = None) -> None:
@@ -132,7 +132,6 @@ class MujocoBackend(BackendCore):
 
     def step(self, actions: torch.Tensor) -> StepResult:
         self._begin_step(actions)
-        self._ctrl[:] = self._target
         self._push()
 
         failed = self._advance()
@@ -160,30 +159,31 @@ class MujocoBackend(BackendCore):
     def _warning_counts(self) -> np.ndarray:
         return self.batch.warning[:, _BAD_WARNINGS, 1].sum(axis=1)
 
-    def _exploded(self) -> np.ndarray:
-        qpos, qvel = self._qpos, self._qvel
-        finite = np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1)
-        finite &= np.isfinite(self._sensordata).all(axis=1)
+    def _exploded(self) -> Any:
+        """Envs with a non-finite state or a speed no simulation reaches (numpy, or torch for a device)."""
+        qpos, qvel, xp = self._qpos, self._qvel, namespace(self._qpos)
+        finite = xp.all(xp.isfinite(qpos), axis=1) & xp.all(xp.isfinite(qvel), axis=1)
+        finite &= xp.all(xp.isfinite(self._sensordata), axis=1)
         with np.errstate(invalid="ignore"):
-            calm = np.abs(qvel).max(axis=1) < MAX_SPEED
+            calm = xp.max(xp.abs(qvel), axis=1) < MAX_SPEED
         return ~(finite & calm)
 
     def _push(self) -> None:
         kicks = self._push_kicks()
         if kicks is not None:
             due, kick = kicks
-            self._qvel[due, 0:2] += kick  # the batch steps from written state
+            self._qvel[due, 0:2] += like(self._qvel, kick)  # the simulator steps from written state
 
     # ------------------------------------------------------------------ resets
     def _spawn(self, rows: np.ndarray) -> None:
         spawn = self._draw_spawn(rows)
         qpos, qvel = self._qpos, self._qvel
-        qpos[rows, 0:3] = spawn.pos
-        qpos[rows, 3:7] = spawn.quat
-        qpos[rows, 7:] = spawn.joints
+        qpos[rows, 0:3] = like(qpos, spawn.pos)
+        qpos[rows, 3:7] = like(qpos, spawn.quat)
+        qpos[rows, 7:] = like(qpos, spawn.joints)
         qvel[rows] = 0.0
-        qvel[rows, 0:6] = spawn.base_vel
-        self._ctrl[rows] = self.default_joint_pos
+        qvel[rows, 0:6] = like(qvel, spawn.base_vel)
+        self._ctrl[rows] = like(self._ctrl, self.default_joint_pos)
 
     def _randomize_model(self, rows: np.ndarray) -> None:
         rand, st = self.sim.randomization, self._streams

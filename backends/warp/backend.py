@@ -1,15 +1,15 @@
 """The warp backend: the MuJoCo backend's compiled Go2 model, stepped by MuJoCo Warp (``mujoco_warp``).
 
 Everything but the stepping is the MuJoCo backend's: the same compiled MJCF and solver settings, the same
-spawns, pushes and readout of ``qpos``/``qvel``/``sensordata`` into the named state.  Those arrays are
-host numpy arrays: on warp's CPU device they are the warp arrays themselves (no copies); on a GPU they are
-mirrors, pulled once per policy step and pushed back after a host write (a reset or a push).  The named
-state therefore lives on the host for now; a fill on the device is the next step towards GPU speed.
+spawns, pushes and readout of ``qpos``/``qvel``/``sensordata`` into the named state.  Here those arrays are
+torch views of the warp arrays on the warp device (``wp.to_torch``, no copies), and the named state is
+filled on that device (``fills_on_device``): on a GPU a policy step touches the host only for resets, pushes
+and per-env model randomisation, which are drawn there and written into the device arrays.
 
 Per policy step: the PD targets into ``ctrl``, ``decimation`` calls of ``mjw.step``, then the position and
 velocity stages and their sensors at the new state (as the MuJoCo backend's persistent batch does), so
 positions, velocities and contact detection are current; contact forces and ``torques`` are those of the last
-physics substep.
+physics substep.  On CUDA, warp runs on torch's current stream, so the two never race over the arrays.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
+import torch
 from lapp_backends.mujoco.backend import MujocoBackend
 from lapp_backends.warp.support import check_supported
 
@@ -31,7 +32,6 @@ if TYPE_CHECKING:
 # per world: room for every foot and body contact of a tumbling Go2, and the constraint rows they make
 CONTACTS_PER_WORLD = 64
 CONSTRAINTS_PER_WORLD = 256
-MIRRORED = ("qpos", "qvel", "ctrl", "sensordata", "actuator_force")
 # what set_const derives from masses and inertias (its FIXED and INERT0 groups)
 MASS_DERIVED = ("body_subtreemass", "body_invweight0", "dof_invweight0", "tendon_invweight0", "actuator_acc0")
 
@@ -46,17 +46,28 @@ def warp_device(wanted: str) -> str:
 
 
 class WarpBackend(MujocoBackend):
-    """The legged family on MuJoCo Warp (``sim.backend = "warp"``)."""
+    """The legged family on MuJoCo Warp (``sim.backend = "warp"``); its named state lives on the warp device."""
 
-    def __new__(cls, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> WarpBackend:
+    def __new__(cls, sim: SimSpec, device: str | None = None, reads: Collection[str] | None = None) -> WarpBackend:
         return object.__new__(cls)
 
-    label = "warp"  # its named state is on the host too (see the module docstring)
+    label = "warp"
+    fills_on_device = True
 
-    def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
+    def __init__(self, sim: SimSpec, device: str | None = None, reads: Collection[str] | None = None) -> None:
         check_supported(sim)
         os.environ.setdefault("WARP_CACHE_PATH", os.path.expanduser("~/.cache/warp"))  # kernels compile once
-        super().__init__(sim, device, reads)
+        import warp as wp
+
+        self.wp_device = warp_device(sim.warp_device)
+        self.device = wp.device_to_torch(self.wp_device)
+        super().__init__(sim, device, reads)  # type: ignore[arg-type]
+
+    def _require_cpu(self, device: str | None, label: str) -> None:  # type: ignore[override]
+        """The state is where warp steps (``sim.warp_device``); a caller asking for another device is told so."""
+        if device is not None and torch.device(device) != torch.device(self.device):
+            raise ValueError(f"the {label} backend keeps its named state on its warp device ({self.device}); "
+                             f"set sim.warp_device, or move tensors to {device} above it")
 
     def _load(self) -> None:
         import mujoco_warp as mjw
@@ -64,7 +75,6 @@ class WarpBackend(MujocoBackend):
 
         wp.config.quiet = True
         self.nthread = 1
-        self.wp_device = warp_device(self.sim.warp_device)
         self._wp, n = wp, self.num_envs
         self._mjw = mjw
         # a fresh MjData, not forwarded: at qpos0 the robot may stand inside a terrain (a one-tile stairs
@@ -77,31 +87,40 @@ class WarpBackend(MujocoBackend):
             self.wdata = mjw.put_data(self.model, host, nworld=n, nconmax=CONTACTS_PER_WORLD,
                                       njmax=CONSTRAINTS_PER_WORLD)
         self._on_host = self.wp_device == "cpu"
-        arrays = {name: getattr(self.wdata, name) for name in MIRRORED}
-        # on the CPU device the host arrays are the warp arrays; on a GPU, copies kept in step
-        self._host = {name: a.numpy() if self._on_host else np.array(a.numpy()) for name, a in arrays.items()}
-        self._qpos, self._qvel, self._ctrl = self._host["qpos"], self._host["qvel"], self._host["ctrl"]
-        self._sensordata, self._actuator_force = self._host["sensordata"], self._host["actuator_force"]
+        d = self.wdata
+        self._qpos, self._qvel, self._ctrl = wp.to_torch(d.qpos), wp.to_torch(d.qvel), wp.to_torch(d.ctrl)
+        self._sensordata, self._actuator_force = wp.to_torch(d.sensordata), wp.to_torch(d.actuator_force)
         self._reset_mask = wp.zeros(n, dtype=bool, device=self.wp_device)
         self._per_env_host: dict[str, np.ndarray] = {}
+        self._graph: Any = None  # the recorded policy-step physics (sim.warp_graph)
+        wp.synchronize_device(self.wp_device)  # the uploads above, before torch's stream reads them
 
-    # ------------------------------------------------------------------ host <-> device
-    def _push_to_device(self, names: tuple[str, ...] = ("qpos", "qvel", "ctrl")) -> None:
-        if not self._on_host:
-            for name in names:
-                getattr(self.wdata, name).assign(self._host[name])
+    def _setup_constants(self) -> None:
+        """The MuJoCo backend's sensor indices and collision owners, as tensors on the device."""
+        super()._setup_constants()
+        for name in ("_i_foot_pos", "_i_foot_vel", "_i_foot_ang", "_i_foot_force", "_i_base_force",
+                     "_i_collision_force"):
+            setattr(self, name, torch.as_tensor(getattr(self, name), dtype=torch.int64, device=self.device))
+        self._collision_member = torch.as_tensor(self._collision_member, device=self.device)
 
-    def _pull_from_device(self) -> None:
-        if not self._on_host:
-            for name in MIRRORED:
-                self._host[name][:] = getattr(self.wdata, name).numpy()
+    def _stream(self) -> Any:
+        """On CUDA, warp's launches and copies on torch's current stream: ordered with the torch reads and
+        writes of the same arrays, with no synchronisation."""
+        wp = self._wp
+        return contextlib.nullcontext() if self._on_host else wp.ScopedStream(wp.stream_from_torch(self.device))
+
+    def reset(self, ids: Any = None) -> None:
+        with self._stream():
+            super().reset(ids)
+
+    def step(self, actions: torch.Tensor) -> Any:
+        with self._stream():
+            return super().step(actions)
 
     def _quietly(self, fn: Any, *args: Any) -> None:
         """Warp prints solver-limit notices from its kernels on older versions; keep them off the terminal."""
         with contextlib.redirect_stdout(io.StringIO()):
             fn(*args)
-        if self.wp_device != "cpu":
-            self._wp.synchronize_device(self.wp_device)
 
     def _current_stages(self) -> None:
         """Positions, velocities and their sensors at the state just reached (contact forces stay the last
@@ -115,26 +134,33 @@ class WarpBackend(MujocoBackend):
         mask = np.zeros(self.num_envs, dtype=bool)
         mask[rows] = True
         self._reset_mask.assign(mask)
-        self._pull_from_device()
         self._quietly(self._mjw.reset_data, self.wmodel, self.wdata, self._reset_mask)
-        self._pull_from_device()
 
     def _settle(self, rows: np.ndarray) -> None:
-        self._push_to_device()
         self._quietly(self._mjw.forward, self.wmodel, self.wdata)
-        self._pull_from_device()
 
-    def _advance(self) -> np.ndarray:
-        """``decimation`` warp steps from the written host state; warp flags no envs (NaNs: ``_exploded``)."""
-        self._push_to_device()
+    def _physics(self) -> None:
         for _ in range(self.decimation):
             self._quietly(self._mjw.step, self.wmodel, self.wdata)
         self._current_stages()
-        self._pull_from_device()
-        return np.zeros(self.num_envs, dtype=bool)
+
+    def _advance(self) -> torch.Tensor:
+        """``decimation`` warp steps from the written state; warp flags no envs (NaNs: ``_exploded``).
+        With ``sim.warp_graph`` the first step runs the kernels (compiling them) and then records them as a
+        graph without running them again; every later step replays that graph."""
+        if not self.sim.warp_graph:
+            self._physics()
+        elif self._graph is None:
+            self._physics()
+            with self._wp.ScopedCapture(device=self.wp_device) as capture:
+                self._physics()
+            self._graph = capture.graph
+        else:
+            self._wp.capture_launch(self._graph)
+        return torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
 
     def close(self) -> None:
-        self.wdata = self.wmodel = None  # type: ignore[assignment]
+        self.wdata = self.wmodel = self._graph = None  # type: ignore[assignment]
 
     # ------------------------------------------------------------------ per-env model fields
     def _per_env(self, field: str) -> np.ndarray:
@@ -146,6 +172,7 @@ class WarpBackend(MujocoBackend):
             rows = np.broadcast_to(first, (self.num_envs, *first.shape[1:])).copy()
             per_world = self._wp.array(rows, dtype=shared.dtype, device=self.wp_device)
             setattr(self.wmodel, field, per_world)
+            self._graph = None  # it holds the shared row's address: record it again
             self._per_env_host[field] = per_world.numpy() if self._on_host else rows
         return self._per_env_host[field]
 
@@ -172,7 +199,7 @@ class WarpBackend(MujocoBackend):
         if getattr(self, "_render_data", None) is None:
             self._render_data = mujoco.MjData(self.model)
         data = self._render_data
-        data.qpos[:], data.qvel[:] = self._qpos[env], self._qvel[env]
+        data.qpos[:], data.qvel[:] = self._qpos[env].cpu().numpy(), self._qvel[env].cpu().numpy()
         mujoco.mj_forward(self.model, data)
         renderer.update_scene(data, camera)
         if decorate is not None:

@@ -153,7 +153,7 @@ class TaskEnv:
         self.episode_length += 1
         log: dict[str, Any] = {}
         nan = result.info.get("nan_resets", 0)
-        nan = nan if isinstance(nan, int) else int(nan)  # a plain int from the backends: no host sync
+        nan = nan if isinstance(nan, int) else int(nan)  # a device-filled backend: one sync, like the resets
         self.nan_resets += nan
         ids = dones.nonzero().flatten()
         if len(ids):

@@ -262,6 +262,9 @@ class SimSpec(Strict):
     contact: ContactSpec = Field(default_factory=ContactSpec, description="contact thresholds of the named state")
     warp_device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$", description="the device the warp "
                              "backend steps on: auto (CUDA when warp sees one), cpu, cuda or cuda:N")
+    warp_graph: bool = Field(True, description="the warp backend records a policy step's physics (decimation "
+                             "warp steps, then the position and velocity stages) once as a graph and replays it: "
+                             "one launch per step instead of one per kernel")
     entities: dict[str, EntitySpec] = Field(default_factory=dict, description="where the robot family's scene "
                                             "entities (goals) are placed at reset, replacing the family's box")
     objects: dict[str, ObjectSpec] = Field(default_factory=dict, description="rigid objects added to the scene "
