@@ -326,7 +326,8 @@ class JointReadout:
 
     def points(self, names: str) -> np.ndarray:
         """(n, k, 3) of the comma-separated ``names``."""
-        return np.stack([self.point(n) for n in names.split(",")], axis=1)
+        points = [self.point(n) for n in names.split(",")]
+        return namespace(points[0]).stack(points, axis=1)
 
 
 def object_entry(source: str, target: str, raw: JointReadout) -> np.ndarray:
@@ -338,7 +339,7 @@ def object_entry(source: str, target: str, raw: JointReadout) -> np.ndarray:
         return raw.entities[entity] - raw.sites[site]
     if source == "distance":  # target = "a,b>c"
         starts, _, end = target.partition(">")
-        return np.linalg.norm(raw.points(starts) - raw.point(end)[:, None, :], axis=-1)
+        return norm3(raw.points(starts) - raw.point(end)[:, None, :])
     free = raw.free[target]
     quat = free[:, 3:7]
     return {"body_quat": lambda: quat, "body_rpy": lambda: rpy(quat), "body_lin_vel": lambda: free[:, 7:10],
@@ -522,7 +523,9 @@ class BackendCore:
 
     def _fill_joints(self, rows: np.ndarray | slice, raw: JointReadout) -> None:
         """The articulated fill: each entry from the readout array its ``source`` names (see lapp_cli.state)."""
-        s = self._np
+        s = self._fill_target
+        if self.fills_on_device and isinstance(rows, np.ndarray):
+            rows = torch.from_numpy(rows.astype(np.int64)).to(self.device)
         for name in s:
             var = self.family[name]
             src = var.source
@@ -531,7 +534,8 @@ class BackendCore:
             value = self._joint_entry(src, raw.q, raw.qd, raw.torques)
             if value is None:
                 value = object_entry(src, var.target, raw)
-            s[name][rows] = value.reshape(s[name][rows].shape)
+            value = value.reshape(s[name][rows].shape)
+            s[name][rows] = value if isinstance(value, np.ndarray) else value.to(s[name].dtype)
 
     def _fill(self, rows: np.ndarray | slice, raw: RawReadout) -> None:
         """The legged fill: the instantaneous entries of the state for ``rows`` from the simulator's raw

@@ -33,9 +33,14 @@ def env_of(task: str, *sets: str) -> TaskEnv:
 
 
 def deepest_penetration(env: TaskEnv, row: int) -> float:
-    """The deepest contact of env ``row`` between a hand and anything else, m (0 when none overlaps)."""
+    """The deepest contact of env ``row`` between a hand and anything else, m (0 when none overlaps), by
+    MuJoCo's own collision at the pose the backend reached."""
     backend = env.backend
-    model, data = backend.model, backend.batch.get_data(row, mujoco.MjData(backend.model))
+    model, data = backend.model, mujoco.MjData(backend.model)
+    if hasattr(backend, "batch"):
+        backend.batch.get_data(row, data)
+    else:  # warp: its pose and goal markers, read back from the device
+        data.qpos[:], data.mocap_pos[:] = backend._qpos[row].cpu().numpy(), backend._mocap_pos[row].cpu().numpy()
     mujoco.mj_forward(model, data)
     hand = {b for b in range(model.nbody) if model.body(b).name.startswith(("right/", "left/"))}
     pairs = [(data.contact[i].dist, data.contact[i].geom1, data.contact[i].geom2) for i in range(data.ncon)]
@@ -43,9 +48,12 @@ def deepest_penetration(env: TaskEnv, row: int) -> float:
     return max([0.0, *depths])
 
 
+@pytest.mark.parametrize("backend", ["mujoco", "warp"])
 @pytest.mark.parametrize("task", TASKS)
-def test_the_scene_holds_still_under_zero_action(task: str) -> None:
-    env = env_of(task)
+def test_the_scene_holds_still_under_zero_action(task: str, backend: str) -> None:
+    if backend == "warp":
+        pytest.importorskip("mujoco_warp", reason="the warp extra is not installed")
+    env = env_of(task, f"sim.backend='{backend}'", "sim.warp_device='cpu'")
     try:
         start = env.state["object_pos"].clone()
         zero = torch.zeros(env.num_envs, env.num_actions)
@@ -208,11 +216,10 @@ def test_the_appendix_terms_rise_toward_their_goals() -> None:
     assert still[0] < 1e-20
 
 
-@pytest.mark.parametrize("backend", ["pybullet", "warp"])
-def test_other_backends_refuse_the_hands_with_one_line(backend: str, tmp_path: Path) -> None:
+def test_pybullet_refuses_the_hands_with_one_line(tmp_path: Path) -> None:
     shutil.copytree(REPO / "prompts", tmp_path / "prompts")
     text = (REPO / "tasks" / "hand_over.toml").read_text()
-    (tmp_path / "task.toml").write_text(text.replace('backend = "mujoco"', f'backend = "{backend}"'))
+    (tmp_path / "task.toml").write_text(text.replace('backend = "mujoco"', 'backend = "pybullet"'))
     out = subprocess.run([LAPP, "tasks", "validate", "task.toml"], capture_output=True, text=True, timeout=120,
                          cwd=tmp_path)
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr

@@ -158,10 +158,38 @@ def test_a_recorded_step_graph_replays_the_same_physics_as_launching_every_kerne
     assert recorded._mjw.calls < launched._mjw.calls / 3
 
 
+def test_the_shadow_hands_on_warp_follow_the_mujoco_backend_through_a_hand_over() -> None:
+    from lapp_backends.warp.backend import WarpPartsBackend
+
+    from lapp_cli.env import TaskEnv
+
+    runs: dict[str, list[dict[str, np.ndarray]]] = {}
+    for name in ("mujoco", "warp"):
+        spec = load_task(TASKS / "hand_over.toml", ["sim.num_envs=2", f"sim.backend='{name}'",
+                                                   "sim.warp_device='cpu'"])
+        env = TaskEnv(spec, obs_noise=False)
+        assert (name == "warp") == isinstance(env.backend, WarpPartsBackend)
+        draws = torch.Generator().manual_seed(1)
+        runs[name] = []
+        for _ in range(50):  # 1 s of random hand motion
+            env.step(torch.randn(2, env.num_actions, generator=draws))
+            runs[name].append({k: env.state[k].cpu().numpy().copy() for k in
+                               ("joint_pos", "object_pos", "right_fingertips", "left_fingertips")})
+        env.close()
+    mj, wp = runs["mujoco"], runs["warp"]
+    for key, tolerance in (("joint_pos", 0.01), ("object_pos", 0.005), ("right_fingertips", 0.005),
+                           ("left_fingertips", 0.005)):
+        assert max(np.abs(a[key] - b[key]).max() for a, b in zip(mj, wp, strict=True)) < tolerance, key
+    assert np.abs(mj[-1]["joint_pos"] - mj[0]["joint_pos"]).max() > 0.3  # the hands moved ...
+    assert np.abs(mj[-1]["object_pos"] - mj[0]["object_pos"]).max() > 0.02  # ... and so did the ball
+
+
 def test_what_warp_cannot_simulate_yet_is_one_spec_error_naming_the_key() -> None:
     with pytest.raises(SpecError) as err:
-        load_task(TASKS / "hand_over.toml", ["sim.backend='warp'"])
-    assert [p.key for p in err.value.problems] == ["sim.robot"]
+        load_task(TASKS / "plane.toml", ["sim.backend='warp'", "sim.robot='menagerie:unitree_go2'"])
+    # (without the menagerie package installed, that is a second problem of the same key)
+    assert {p.key for p in err.value.problems} == {"sim.robot"}
+    assert any("not supported on warp" in p.message and "run on mujoco" in p.message for p in err.value.problems)
 
 
 def test_without_the_warp_extra_the_backend_names_the_install(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -17,9 +17,9 @@ from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
-from lapp_backends.common import JointReadout
+from lapp_backends.common import JointReadout, like
 from lapp_backends.mujoco.backend import MujocoBackend
-from lapp_backends.rotations import euler_quat, yaw_then_tilt
+from lapp_backends.rotations import euler_quat, namespace, yaw_then_tilt
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import ObjectSpec
@@ -47,6 +47,8 @@ def add_objects(spec: mujoco.MjSpec, objects: Mapping[str, ObjectSpec]) -> None:
 
 
 class ArticulatedBackend(MujocoBackend):
+    index_arrays = ("_qpos_adr", "_dof_adr")
+
     def _model_spec(self) -> mujoco.MjSpec:
         """The robot's own model; lapp adds a position actuator per driven joint to it."""
         spec = mujoco.MjSpec.from_file(str(self.robot.mjcf))
@@ -105,9 +107,7 @@ class ArticulatedBackend(MujocoBackend):
                              f"{[j.name for j in joints]} in that order")
         self._setup_readout()
         self._mocap = {name: int(model.body_mocapid[model.body(f"entity_{name}").id]) for name in self.family.entities}
-        self._site_xpos = self.batch.bind("site_xpos")
-        self._xpos = self.batch.bind("xpos")
-        self._mocap_pos = self.batch.bind("mocap_pos")
+        self._site_xpos, self._xpos, self._mocap_pos = (self._array(n) for n in ("site_xpos", "xpos", "mocap_pos"))
         self._setup_objects()
 
     def _setup_readout(self) -> None:
@@ -157,17 +157,18 @@ class ArticulatedBackend(MujocoBackend):
         return
 
     def _spawn(self, rows: np.ndarray) -> None:
-        self._qpos[rows[:, None], self._qpos_adr[None, :]] = self._draw_joints(rows)
+        qpos = self._qpos
+        qpos[rows[:, None], self._qpos_adr[None, :]] = like(qpos, self._draw_joints(rows))
         self._qvel[rows] = 0.0
         for qadr, _, obj in self._objects:
             pos = np.asarray(obj.pos) + self._streams.uniform(rows, -np.asarray(obj.spread), np.asarray(obj.spread), 3)
             euler = np.tile(np.asarray(obj.euler, dtype=np.float64), (len(rows), 1))
             euler[:, 2] += self._streams.uniform(rows, -obj.yaw_spread, obj.yaw_spread, 1)[:, 0]
-            self._qpos[rows, qadr:qadr + 3] = pos
-            self._qpos[rows, qadr + 3:qadr + 7] = yaw_then_tilt(euler)
+            qpos[rows, qadr:qadr + 3] = like(qpos, pos)
+            qpos[rows, qadr + 3:qadr + 7] = like(qpos, yaw_then_tilt(euler))
         for name, pos in self._draw_entities(rows).items():
-            self._mocap_pos[rows, self._mocap[name]] = pos
-        self._ctrl[rows] = self.default_joint_pos
+            self._mocap_pos[rows, self._mocap[name]] = like(self._mocap_pos, pos)
+        self._ctrl[rows] = like(self._ctrl, self.default_joint_pos)
 
     def _read(self, rows: np.ndarray | slice) -> None:
         qpos, qvel = self._qpos[rows], self._qvel[rows]
@@ -177,7 +178,7 @@ class ArticulatedBackend(MujocoBackend):
             sites={s: xpos[:, i] for s, i in self._site_ids.items()},
             entities={name: mocap[:, i] for name, i in self._mocap.items()},
             bodies={b: bpos[:, i] for b, i in self._body_ids.items()},
-            free={b: np.concatenate([qpos[:, q:q + 7], qvel[:, d:d + 6]], axis=1)
+            free={b: namespace(qpos).concat([qpos[:, q:q + 7], qvel[:, d:d + 6]], axis=1)
                   for b, (q, d) in self._free_adr.items()}))
 
     def __repr__(self) -> str:

@@ -69,15 +69,23 @@ class MujocoBackend(BackendCore):
         self._setup_state()
         self.reset()
 
+    # index arrays into the simulator's arrays that a device-filled subclass moves to its device
+    index_arrays: tuple[str, ...] = ("_i_foot_pos", "_i_foot_vel", "_i_foot_ang", "_i_foot_force", "_i_base_force",
+                                     "_i_collision_force", "_collision_member")
+
     def _load(self) -> None:
         """The stepper of the compiled model and the host arrays the readout reads (``_qpos`` ...)."""
         self.nthread = self.sim.solver.nthread or available_cores()
         self.batch = mj_batch.Batch(self.model, self.num_envs, nthread=self.nthread, persistent=True)
-        self._qpos = self.batch.bind("qpos")
-        self._qvel = self.batch.bind("qvel")
-        self._ctrl = self.batch.bind("ctrl")
-        self._sensordata = self.batch.bind("sensordata")
-        self._actuator_force = self.batch.bind("actuator_force")
+        self._bind_state_arrays()
+
+    def _bind_state_arrays(self) -> None:
+        for name in ("qpos", "qvel", "ctrl", "sensordata", "actuator_force"):
+            setattr(self, f"_{name}", self._array(name))
+
+    def _array(self, name: str) -> Any:
+        """The simulator's per-env array ``name`` (n, ...), written and read in place."""
+        return self.batch.bind(name)
 
     # ------------------------------------------------------------------ setup
     def _compile(self) -> mujoco.MjModel:

@@ -1,7 +1,9 @@
-"""The warp backend: the MuJoCo backend's compiled Go2 model, stepped by MuJoCo Warp (``mujoco_warp``).
+"""The warp backend: the MuJoCo backend's compiled models, stepped by MuJoCo Warp (``mujoco_warp``).
 
 Everything but the stepping is the MuJoCo backend's: the same compiled MJCF and solver settings, the same
-spawns, pushes and readout of ``qpos``/``qvel``/``sensordata`` into the named state.  Here those arrays are
+spawns, pushes and readout of ``qpos``/``qvel``/``sensordata`` into the named state, for the legged family
+(``WarpBackend``) and the fixed-base articulated one (``WarpArticulatedBackend``, ``WarpPartsBackend``: the
+Shadow Hands, whose readout adds ``site_xpos``, ``xpos`` and ``mocap_pos``).  Here those arrays are
 torch views of the warp arrays on the warp device (``wp.to_torch``, no copies), and the named state is
 filled on that device (``fills_on_device``): on a GPU a policy step touches the host only for resets, pushes
 and per-env model randomisation, which are drawn there and written into the device arrays.
@@ -23,15 +25,15 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 import torch
+from lapp_backends.mujoco.articulated import ArticulatedBackend
 from lapp_backends.mujoco.backend import MujocoBackend
+from lapp_backends.mujoco.parts import PartsBackend
+from lapp_backends.robots import resolve_robot
 from lapp_backends.warp.support import check_supported
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import SimSpec
 
-# per world: room for every foot and body contact of a tumbling Go2, and the constraint rows they make
-CONTACTS_PER_WORLD = 64
-CONSTRAINTS_PER_WORLD = 256
 # what set_const derives from masses and inertias (its FIXED and INERT0 groups)
 MASS_DERIVED = ("body_subtreemass", "body_invweight0", "dof_invweight0", "tendon_invweight0", "actuator_acc0")
 
@@ -49,10 +51,18 @@ class WarpBackend(MujocoBackend):
     """The legged family on MuJoCo Warp (``sim.backend = "warp"``); its named state lives on the warp device."""
 
     def __new__(cls, sim: SimSpec, device: str | None = None, reads: Collection[str] | None = None) -> WarpBackend:
+        robot = resolve_robot(sim.robot) if cls is WarpBackend else None
+        if robot is not None and robot.parts:
+            return object.__new__(WarpPartsBackend)
+        if robot is not None and robot.mjcf is not None:
+            return object.__new__(WarpArticulatedBackend)
         return object.__new__(cls)
 
     label = "warp"
     fills_on_device = True
+    # per world: room for every foot and body contact of a tumbling Go2, and the constraint rows they make
+    contacts_per_world = 64
+    constraints_per_world = 256
 
     def __init__(self, sim: SimSpec, device: str | None = None, reads: Collection[str] | None = None) -> None:
         check_supported(sim)
@@ -84,24 +94,26 @@ class WarpBackend(MujocoBackend):
             self.wmodel = mjw.put_model(self.model)
             if hasattr(self.wmodel.opt, "warn_overflow"):  # solver-limit notices, one line per world and step
                 self.wmodel.opt.warn_overflow = False
-            self.wdata = mjw.put_data(self.model, host, nworld=n, nconmax=CONTACTS_PER_WORLD,
-                                      njmax=CONSTRAINTS_PER_WORLD)
+            self.wdata = mjw.put_data(self.model, host, nworld=n, nconmax=self.contacts_per_world,
+                                      njmax=self.constraints_per_world)
         self._on_host = self.wp_device == "cpu"
-        d = self.wdata
-        self._qpos, self._qvel, self._ctrl = wp.to_torch(d.qpos), wp.to_torch(d.qvel), wp.to_torch(d.ctrl)
-        self._sensordata, self._actuator_force = wp.to_torch(d.sensordata), wp.to_torch(d.actuator_force)
+        self._bind_state_arrays()
         self._reset_mask = wp.zeros(n, dtype=bool, device=self.wp_device)
         self._per_env_host: dict[str, np.ndarray] = {}
         self._graph: Any = None  # the recorded policy-step physics (sim.warp_graph)
         wp.synchronize_device(self.wp_device)  # the uploads above, before torch's stream reads them
 
+    def _array(self, name: str) -> torch.Tensor:
+        """A torch view (no copy) of the warp data's per-world array ``name``."""
+        return self._wp.to_torch(getattr(self.wdata, name))
+
     def _setup_constants(self) -> None:
-        """The MuJoCo backend's sensor indices and collision owners, as tensors on the device."""
+        """The MuJoCo backend's index arrays into the simulator's arrays, as tensors on the device."""
         super()._setup_constants()
-        for name in ("_i_foot_pos", "_i_foot_vel", "_i_foot_ang", "_i_foot_force", "_i_base_force",
-                     "_i_collision_force"):
-            setattr(self, name, torch.as_tensor(getattr(self, name), dtype=torch.int64, device=self.device))
-        self._collision_member = torch.as_tensor(self._collision_member, device=self.device)
+        for name in self.index_arrays:
+            host = np.asarray(getattr(self, name))
+            setattr(self, name, torch.as_tensor(host.astype(np.int64) if host.dtype.kind in "iu" else host,
+                                                device=self.device))
 
     def _stream(self) -> Any:
         """On CUDA, warp's launches and copies on torch's current stream: ordered with the torch reads and
@@ -200,6 +212,8 @@ class WarpBackend(MujocoBackend):
             self._render_data = mujoco.MjData(self.model)
         data = self._render_data
         data.qpos[:], data.qvel[:] = self._qpos[env].cpu().numpy(), self._qvel[env].cpu().numpy()
+        if self.model.nmocap:  # the goal markers
+            data.mocap_pos[:] = self.wdata.mocap_pos.numpy()[env]
         mujoco.mj_forward(self.model, data)
         renderer.update_scene(data, camera)
         if decorate is not None:
@@ -212,3 +226,14 @@ class WarpBackend(MujocoBackend):
     def __repr__(self) -> str:
         return (f"WarpBackend(robot={self.robot.name!r}, terrain={self.terrain.kind!r}, "
                 f"num_envs={self.num_envs}, device={self.wp_device!r})")
+
+
+class WarpArticulatedBackend(WarpBackend, ArticulatedBackend):
+    """A fixed-base robot of its own MJCF on MuJoCo Warp: the articulated family's model and readout."""
+
+    # fingers on objects: the hands' densest scene (kettle, random actions) reached 18 contacts, 153 rows
+    constraints_per_world = 512
+
+
+class WarpPartsBackend(WarpArticulatedBackend, PartsBackend):
+    """The packaged-parts robots (the Shadow Hands) on MuJoCo Warp."""

@@ -5,8 +5,6 @@ from __future__ import annotations
 import importlib.util
 from typing import TYPE_CHECKING
 
-from lapp_backends.support import check_legged_robot
-
 from lapp_cli.spec import SpecError
 
 if TYPE_CHECKING:
@@ -19,7 +17,10 @@ def check_supported(sim: SimSpec, file: str | None = None) -> None:
     """Raise ``SpecError`` (naming the key) for a sim section this backend cannot run."""
     if importlib.util.find_spec("mujoco_warp") is None or importlib.util.find_spec("warp") is None:
         raise SpecError(file, "sim.backend", f"backend 'warp' needs mujoco-warp and warp-lang: {INSTALL}")
-    check_legged_robot(sim, file, "warp yet", "it steps the legged family's compiled models")
+    if sim.robot.startswith("menagerie:"):
+        raise SpecError(file, "sim.robot", f"robot {sim.robot!r} is not supported on warp yet: it steps lapp's "
+                        "compiled models (the legged family's and robot.mjcf or [[part]] robots); menagerie MJCF "
+                        "robots run on mujoco")
 
 
 __all__ = ["INSTALL", "check_supported"]
