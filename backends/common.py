@@ -422,6 +422,13 @@ class BackendCore:
     def _rows(self, ids: Any) -> np.ndarray:
         return env_rows(ids, self.num_envs)
 
+    def _fill_rows(self, rows: np.ndarray | slice) -> Any:
+        """``rows`` as an index of the arrays the fill writes: numpy rows become a tensor on the device for a
+        device fill (CUDA takes no host index beside a device one)."""
+        if self.fills_on_device and isinstance(rows, np.ndarray):
+            return torch.from_numpy(rows.astype(np.int64)).to(self.device)
+        return rows
+
     def _begin_step(self, actions: Any) -> None:
         """Store the actions and the previous step's entries; write the PD targets (float64, the simulator's)."""
         c = self.sim.control
@@ -524,8 +531,7 @@ class BackendCore:
     def _fill_joints(self, rows: np.ndarray | slice, raw: JointReadout) -> None:
         """The articulated fill: each entry from the readout array its ``source`` names (see lapp_cli.state)."""
         s = self._fill_target
-        if self.fills_on_device and isinstance(rows, np.ndarray):
-            rows = torch.from_numpy(rows.astype(np.int64)).to(self.device)
+        rows = self._fill_rows(rows)
         for name in s:
             var = self.family[name]
             src = var.source
@@ -543,8 +549,7 @@ class BackendCore:
         allocated) are not computed."""
         s, quat, pos = self._fill_target, raw.base_quat, raw.base_pos
         xp = namespace(quat)
-        if self.fills_on_device and isinstance(rows, np.ndarray):
-            rows = torch.from_numpy(rows.astype(np.int64)).to(self.device)
+        rows = self._fill_rows(rows)
 
         def put(name: str, value: Callable[[], Any]) -> None:
             if name in s:

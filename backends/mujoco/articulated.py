@@ -157,8 +157,8 @@ class ArticulatedBackend(MujocoBackend):
         return
 
     def _spawn(self, rows: np.ndarray) -> None:
-        qpos = self._qpos
-        qpos[rows[:, None], self._qpos_adr[None, :]] = like(qpos, self._draw_joints(rows))
+        qpos, at = self._qpos, self._fill_rows(rows)
+        qpos[at[:, None], self._qpos_adr[None, :]] = like(qpos, self._draw_joints(rows))
         self._qvel[rows] = 0.0
         for qadr, _, obj in self._objects:
             pos = np.asarray(obj.pos) + self._streams.uniform(rows, -np.asarray(obj.spread), np.asarray(obj.spread), 3)
