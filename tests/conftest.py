@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -8,6 +9,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ROOT / "tasks"
+# the warp tests' device: cpu here; on a GPU machine LAPP_TEST_WARP_DEVICE=cuda runs them there
+WARP_DEVICE = os.environ.get("LAPP_TEST_WARP_DEVICE", "cpu")
 LAPP = shutil.which("lapp", path=str(Path(sys.executable).parent)) or "lapp"
 
 

@@ -18,7 +18,7 @@ from lapp_cli.env import TaskEnv
 from lapp_cli.evaluation.metrics import success_rule
 from lapp_cli.spec import load_task
 
-from .conftest import LAPP
+from .conftest import LAPP, WARP_DEVICE
 
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ("hand_over", "swing_cup", "kettle")
@@ -53,7 +53,7 @@ def deepest_penetration(env: TaskEnv, row: int) -> float:
 def test_the_scene_holds_still_under_zero_action(task: str, backend: str) -> None:
     if backend == "warp":
         pytest.importorskip("mujoco_warp", reason="the warp extra is not installed")
-    env = env_of(task, f"sim.backend='{backend}'", "sim.warp_device='cpu'")
+    env = env_of(task, f"sim.backend='{backend}'", f"sim.warp_device='{WARP_DEVICE}'")
     try:
         start = env.state["object_pos"].clone()
         zero = torch.zeros(env.num_envs, env.num_actions)

@@ -15,7 +15,7 @@ from lapp_backends.mujoco import MujocoBackend
 from lapp_cli.spec import SpecError, load_task
 from lapp_cli.spec.models import InitSpec, TerrainSpec
 
-from .conftest import LAPP, ROOT, SMALL, TASKS
+from .conftest import LAPP, ROOT, SMALL, TASKS, WARP_DEVICE
 from .test_backend_conformance import trot_action
 
 pytest.importorskip("mujoco_warp", reason="the warp extra is not installed (pip install 'lapp-cli[warp]')")
@@ -27,7 +27,7 @@ ENVS, SECONDS = 4, 1.0
 
 
 def plane_sim(backend: str = "mujoco", **changes: object):
-    spec = load_task(TASKS / "plane.toml", [f"sim.num_envs={ENVS}", "sim.warp_device='cpu'",
+    spec = load_task(TASKS / "plane.toml", [f"sim.num_envs={ENVS}", f"sim.warp_device='{WARP_DEVICE}'",
                                             f"sim.backend='{backend}'"])
     return spec.sim.model_copy(update=changes)
 
@@ -44,7 +44,7 @@ def trots() -> dict[str, dict[str, np.ndarray]]:
         for k in range(steps):
             backend.step(trot_action(k, backend.dt).repeat(ENVS, 1))
             for key in record:
-                record[key].append(backend.state[key].numpy().copy())
+                record[key].append(backend.state[key].cpu().numpy().copy())
         backend.close()
         out[name] = {k: np.stack(v) for k, v in record.items()}
     return out
@@ -92,7 +92,7 @@ def test_a_robot_dropped_on_rough_ground_lands_as_on_the_mujoco_backend(kind: st
         for _ in range(round(0.8 / backend.dt)):
             assert not backend.step(torch.zeros(1, 12)).dones.any()
             for key, values in steps.items():
-                values.append(backend.state[key][0].numpy().copy())
+                values.append(backend.state[key][0].cpu().numpy().copy())
         backend.close()
         record[name] = {k: np.stack(v) for k, v in steps.items()}
     mj, wp = record["mujoco"], record["warp"]
@@ -116,7 +116,7 @@ def test_the_named_state_is_filled_on_the_warp_device_without_a_host_copy_per_st
     assert counter.total() == 0, dict(counter.calls)
     # the state is a fill of the warp arrays themselves: the base position is qpos's, read on the device
     torch.testing.assert_close(backend.state["base_pos"], backend._qpos[:, 0:3])
-    np.testing.assert_allclose(backend.state["base_pos"].numpy(), backend.wdata.qpos.numpy()[:, 0:3])
+    np.testing.assert_allclose(backend.state["base_pos"].cpu().numpy(), backend.wdata.qpos.numpy()[:, 0:3])
 
 
 class CountingWarp:
@@ -166,7 +166,7 @@ def test_the_shadow_hands_on_warp_follow_the_mujoco_backend_through_a_hand_over(
     runs: dict[str, list[dict[str, np.ndarray]]] = {}
     for name in ("mujoco", "warp"):
         spec = load_task(TASKS / "hand_over.toml", ["sim.num_envs=2", f"sim.backend='{name}'",
-                                                   "sim.warp_device='cpu'"])
+                                                   f"sim.warp_device='{WARP_DEVICE}'"])
         env = TaskEnv(spec, obs_noise=False)
         assert (name == "warp") == isinstance(env.backend, WarpPartsBackend)
         draws = torch.Generator().manual_seed(1)
@@ -201,7 +201,7 @@ def test_without_the_warp_extra_the_backend_names_the_install(monkeypatch: pytes
 
 
 def test_two_iterations_of_lapp_train_on_warp(tmp_path) -> None:
-    sets = [a for item in [*SMALL, "train.iterations=2", "sim.backend='warp'", "sim.warp_device='cpu'",
+    sets = [a for item in [*SMALL, "train.iterations=2", "sim.backend='warp'", f"sim.warp_device='{WARP_DEVICE}'",
                            f"train.run_dir='{tmp_path}'"] for a in ("--set", item)]
     out = subprocess.run([LAPP, "train", "plane", *sets], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
