@@ -38,6 +38,12 @@ if TYPE_CHECKING:
 MASS_DERIVED = ("body_subtreemass", "body_invweight0", "dof_invweight0", "tendon_invweight0", "actuator_acc0")
 
 
+def same_device(a: str | torch.device, b: str | torch.device) -> bool:
+    """``cuda`` and ``cuda:0`` are one device (torch.device compares them unequal)."""
+    a, b = torch.device(a), torch.device(b)
+    return a.type == b.type and (a.index or 0) == (b.index or 0)
+
+
 def warp_device(wanted: str) -> str:
     """The warp device name for ``sim.warp_device`` ("auto": the first CUDA device warp sees, else cpu)."""
     import warp as wp
@@ -75,7 +81,7 @@ class WarpBackend(MujocoBackend):
 
     def _require_cpu(self, device: str | None, label: str) -> None:  # type: ignore[override]
         """The state is where warp steps (``sim.warp_device``); a caller asking for another device is told so."""
-        if device is not None and torch.device(device) != torch.device(self.device):
+        if device is not None and not same_device(device, self.device):
             raise ValueError(f"the {label} backend keeps its named state on its warp device ({self.device}); "
                              f"set sim.warp_device, or move tensors to {device} above it")
 
@@ -101,6 +107,9 @@ class WarpBackend(MujocoBackend):
         self._reset_mask = wp.zeros(n, dtype=bool, device=self.wp_device)
         self._per_env_host: dict[str, np.ndarray] = {}
         self._graph: Any = None  # the recorded policy-step physics (sim.warp_graph)
+        self._torch_stream: Any = None
+        self._warp_stream: Any = None
+        self._capture_stream: Any = None
         wp.synchronize_device(self.wp_device)  # the uploads above, before torch's stream reads them
 
     def _array(self, name: str) -> torch.Tensor:
@@ -117,9 +126,34 @@ class WarpBackend(MujocoBackend):
 
     def _stream(self) -> Any:
         """On CUDA, warp's launches and copies on torch's current stream: ordered with the torch reads and
-        writes of the same arrays, with no synchronisation."""
+        writes of the same arrays, with no synchronisation (the warp stream is made once per torch stream)."""
+        if self._on_host:
+            return contextlib.nullcontext()
+        wp, current = self._wp, torch.cuda.current_stream(self.device)
+        if self._torch_stream is not current:
+            self._torch_stream, self._warp_stream = current, wp.stream_from_torch(current)
+        return wp.ScopedStream(self._warp_stream, sync_enter=False)
+
+    def _record(self) -> Any:
+        """The policy step's physics recorded as a graph (not run).  On CUDA on a stream of its own: CUDA
+        records nothing on torch's default (legacy) stream; the graph is then replayed on torch's stream."""
         wp = self._wp
-        return contextlib.nullcontext() if self._on_host else wp.ScopedStream(wp.stream_from_torch(self.device))
+        if self._on_host:
+            own_stream: Any = contextlib.nullcontext()
+        else:  # the launches go to the device's current stream: make it the capture's
+            if self._capture_stream is None:
+                self._capture_stream = wp.Stream(self.wp_device)
+            own_stream = wp.ScopedStream(self._capture_stream, sync_enter=False)
+        with own_stream, wp.ScopedCapture(device=self.wp_device) as capture:
+            self._physics()
+        return capture.graph
+
+    def _host_copy(self, array: Any) -> np.ndarray:
+        """A warp array's values on the host: warp copies on CUDA's legacy stream, so torch's stream (which
+        wrote them) is waited for first."""
+        if not self._on_host:
+            torch.cuda.current_stream(self.device).synchronize()
+        return array.numpy()
 
     def reset(self, ids: Any = None) -> None:
         with self._stream():
@@ -163,10 +197,8 @@ class WarpBackend(MujocoBackend):
         if not self.sim.warp_graph:
             self._physics()
         elif self._graph is None:
-            self._physics()
-            with self._wp.ScopedCapture(device=self.wp_device) as capture:
-                self._physics()
-            self._graph = capture.graph
+            self._physics()  # runs (and compiles) every kernel the graph will hold
+            self._graph = self._record()
         else:
             self._wp.capture_launch(self._graph)
         return torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
@@ -180,7 +212,7 @@ class WarpBackend(MujocoBackend):
         ``world % rows``, so a field of n rows gives each world its own value (one row is shared by all)."""
         if field not in self._per_env_host:
             shared = getattr(self.wmodel, field)
-            first = shared.numpy()[:1]  # one device read
+            first = self._host_copy(shared)[:1]  # one device read
             rows = np.broadcast_to(first, (self.num_envs, *first.shape[1:])).copy()
             per_world = self._wp.array(rows, dtype=shared.dtype, device=self.wp_device)
             setattr(self.wmodel, field, per_world)
@@ -204,7 +236,7 @@ class WarpBackend(MujocoBackend):
             if not self._on_host:
                 for field in MASS_DERIVED:
                     if field in self._per_env_host:
-                        self._per_env_host[field][:] = getattr(self.wmodel, field).numpy()
+                        self._per_env_host[field][:] = self._host_copy(getattr(self.wmodel, field))
 
     def render(self, renderer: Any, env: int = 0, camera: Any = -1, decorate: Any = None) -> np.ndarray:
         """RGB frame of simulation ``env`` through a caller-owned ``mujoco.Renderer`` (from the host arrays)."""
@@ -213,7 +245,7 @@ class WarpBackend(MujocoBackend):
         data = self._render_data
         data.qpos[:], data.qvel[:] = self._qpos[env].cpu().numpy(), self._qvel[env].cpu().numpy()
         if self.model.nmocap:  # the goal markers
-            data.mocap_pos[:] = self.wdata.mocap_pos.numpy()[env]
+            data.mocap_pos[:] = self._host_copy(self.wdata.mocap_pos)[env]
         mujoco.mj_forward(self.model, data)
         renderer.update_scene(data, camera)
         if decorate is not None:
