@@ -405,6 +405,27 @@ def test_only_runs_the_named_settings_and_seeds_and_refuses_a_name_the_sweep_lac
     out = lapp("sweep", labels, "--dry-run", "--only", "every_pair,s1")
     assert [line.split(":")[0].strip() for line in out.stdout.splitlines() if ": train plane" in line] == [
         "plane-every_pair-s1"]
+    out = lapp("sweep", labels, "--dry-run", "--only", "plane-every_pair-s0,plane-third_uniform-s2")
+    assert [line.split(":")[0].strip() for line in out.stdout.splitlines() if ": train plane" in line] == [
+        "plane-every_pair-s0", "plane-third_uniform-s2"]
     bad = lapp("sweep", labels, "--dry-run", "--only", "third_unifrom")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert "--only" in bad.stderr and "'third_unifrom'" in bad.stderr and "third_uniform" in bad.stderr
+    for nothing in (",", "every_pair,s7"):
+        assert lapp("sweep", labels, "--dry-run", "--only", nothing).returncode == 2
+
+
+def test_only_refuses_a_name_that_is_both_a_task_and_a_setting(tmp_path: Path) -> None:
+    from lapp_cli.spec import SpecError
+    from lapp_cli.sweep.commands import select
+
+    trials = expand(load_sweep(sweep_file(tmp_path, """
+        [sweep]
+        tasks = ["plane", "bounding"]
+        [settings]
+        plane = []
+        ppo = ["preference.enabled=false"]
+        """)))
+    assert [t.id for t in select(trials, "bounding,ppo")] == [f"bounding-ppo-s{k}" for k in range(3)]
+    with pytest.raises(SpecError, match="both a setting and a task"):
+        select(trials, "plane")

@@ -50,24 +50,36 @@ def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
 
 
 def select(trials: list[Trial], only: str | None) -> list[Trial]:
-    """The trials ``--only a,b`` names, by setting, task (file stem), seed (``s1``) or trial id; a trial is
-    kept when each kind of name given matches it (``--only third_uniform,s0`` is that setting's seed 0)."""
-    if not only:
+    """The trials ``--only a,b`` names: trial ids, and settings, tasks (file stems) and seeds (``s1``), where
+    names of one kind are alternatives and kinds narrow each other (``--only third_uniform,s0`` is that
+    setting's seed 0; ``--only plane-ppo-s0,plane-lapp-s1`` two trials)."""
+    if only is None:
         return trials
-    names = {n.strip() for n in only.split(",") if n.strip()}
+    names = [n.strip() for n in only.split(",") if n.strip()]
     kinds = {"setting": {t.setting for t in trials}, "task": {Path(t.task).stem for t in trials},
-             "seed": {f"s{t.seed}" for t in trials}, "id": {t.id for t in trials}}
-    unknown = sorted(n for n in names if not any(n in known for known in kinds.values()))
-    if unknown:
-        raise SpecError(None, "--only", f"{unknown[0]!r} is no setting, task, seed (s0) or trial id of this sweep; "
-                        f"settings: {', '.join(sorted(kinds['setting']))}")
-    asked = {kind: names & known for kind, known in kinds.items() if names & known}
+             "seed": {f"s{t.seed}" for t in trials}}
+    ids = {t.id for t in trials}
+    wanted: dict[str, set[str]] = {}
+    for name in names:
+        if name in ids:
+            continue
+        matches = [kind for kind, known in kinds.items() if name in known]
+        if not matches:
+            raise SpecError(None, "--only", f"{name!r} is no setting, task, seed (s0) or trial id of this sweep; "
+                            f"settings: {', '.join(sorted(kinds['setting']))}")
+        if len(matches) > 1:
+            raise SpecError(None, "--only", f"{name!r} is both a {' and a '.join(matches)} of this sweep: name "
+                            "the trial ids instead")
+        wanted.setdefault(matches[0], set()).add(name)
 
-    def keep(trial: Trial) -> bool:
-        values = {"setting": trial.setting, "task": Path(trial.task).stem, "seed": f"s{trial.seed}", "id": trial.id}
-        return all(values[kind] in wanted for kind, wanted in asked.items())
+    def values(trial: Trial) -> dict[str, str]:
+        return {"setting": trial.setting, "task": Path(trial.task).stem, "seed": f"s{trial.seed}"}
 
-    return [t for t in trials if keep(t)]
+    chosen = [t for t in trials if t.id in names
+              or (wanted and all(values(t)[kind] in allowed for kind, allowed in wanted.items()))]
+    if not chosen:
+        raise SpecError(None, "--only", f"{only!r} selects no trial of this sweep")
+    return chosen
 
 
 def resolve_source(spec: SweepSpec, file: Path) -> None:
