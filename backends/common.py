@@ -241,9 +241,9 @@ def finish_step(state: dict[str, Tensor], failed: Tensor, termination: Terminati
 
 
 def ground_height_tensor(terrain: Terrain, x: Any, y: Any) -> Any:
-    """``Terrain.height`` for torch tensors (the Backend protocol's ``ground_height``), on ``x``'s device."""
-    h = terrain.height(np.asarray(x.detach().cpu().numpy()), np.asarray(y.detach().cpu().numpy()))
-    return torch.from_numpy(h.astype(np.float32)).to(x.device)
+    """``Terrain.height`` for torch tensors (the Backend protocol's ``ground_height``): float32 on ``x``'s
+    device, computed there in ``x``'s precision."""
+    return terrain.height(x.detach(), y.detach()).to(torch.float32)
 
 
 MAX_SPEED = 500.0  # m/s or rad/s: any velocity beyond is an exploded simulation
@@ -510,7 +510,7 @@ class BackendCore:
         """Ground height under world points, in the kind of ``x`` (a flat ground needs no host trip)."""
         if self.terrain.flat:
             return x * 0.0
-        return self.terrain.height(x, y) if isinstance(x, np.ndarray) else ground_height_tensor(self.terrain, x, y)
+        return self.terrain.height(x, y)
 
     def _joint_entry(self, source: str, q: Any, qd: Any, torques: Any) -> Any:
         """A joint-space entry of either fill, by its source name (None: not a joint-space source)."""

@@ -1,4 +1,4 @@
-"""Backend-neutral terrains (numpy): geometry from a ``TerrainSpec`` and an exact ground-height query.
+"""Backend-neutral terrains: geometry from a ``TerrainSpec`` and an exact ground-height query.
 
 The world is a grid of ``rows x cols`` square tiles centred on the origin (rows along x, cols along y), on an
 infinite plane at z = 0 that also serves as the border.  Envs are spread over the tiles and spawn at a
@@ -22,9 +22,10 @@ tiles; obstacle placement is random per tile (seeded).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from lapp_backends.rotations import namespace
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TerrainSpec
@@ -70,19 +71,24 @@ class HeightField:
         return ((x >= self.x0) & (x <= self.x0 + 2 * self.half_x)
                 & (y >= self.y0) & (y <= self.y0 + 2 * self.half_y))
 
-    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Interpolated height at points inside the field (callers mask the rest)."""
-        u = np.clip((x - self.x0) / self.dx, 0.0, self.ncol - 1.0)
-        v = np.clip((y - self.y0) / self.dy, 0.0, self.nrow - 1.0)
-        c = np.minimum(u.astype(np.int64), self.ncol - 2)
-        r = np.minimum(v.astype(np.int64), self.nrow - 2)
+    def height(self, x: Any, y: Any, z: Any) -> Any:
+        """Interpolated height at points inside the field (callers mask the rest); ``z`` is ``heights()`` in
+        the kind of ``x`` (numpy, or torch on its device)."""
+        xp = namespace(x)
+        u = xp.clip((x - self.x0) / self.dx, 0.0, self.ncol - 1.0)
+        v = xp.clip((y - self.y0) / self.dy, 0.0, self.nrow - 1.0)
+        c = xp.clip(xp.astype(u, xp.int64), None, self.ncol - 2)
+        r = xp.clip(xp.astype(v, xp.int64), None, self.nrow - 2)
         fx, fy = u - c, v - r
-        z = self.data.astype(np.float64) * self.z_range + self.z0
         h00, h11 = z[r, c], z[r + 1, c + 1]
         h10, h01 = z[r, c + 1], z[r + 1, c]  # (row r, col c+1) and (row r+1, col c)
         lower = fx >= fy  # the triangle below the diagonal
-        return np.where(lower, (1 - fx) * h00 + (fx - fy) * h10 + fy * h11,
+        return xp.where(lower, (1 - fx) * h00 + (fx - fy) * h10 + fy * h11,
                         (1 - fy) * h00 + (fy - fx) * h01 + fx * h11)
+
+    def heights(self) -> np.ndarray:
+        """The samples in metres (float64)."""
+        return self.data.astype(np.float64) * self.z_range + self.z0
 
 
 @dataclass(frozen=True)
@@ -96,9 +102,24 @@ class Terrain:
     hfield: HeightField | None
     has_platform: bool  # a flat PLATFORM square at each tile centre
     tile_boxes: np.ndarray = field(init=False, repr=False)  # (tiles, k, 5) x0 x1 y0 y1 top, for the query
+    # the query's tables as torch tensors, per (device, dtype): a device-filled backend's query stays there
+    _tensors: dict[Any, tuple[Any, Any]] = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tile_boxes", self._group_boxes())
+
+    def _tables(self, like: Any) -> tuple[Any, Any]:
+        """``tile_boxes`` and the height-field samples in the kind of ``like`` (numpy float64, or torch)."""
+        z = self.hfield.heights() if self.hfield is not None else None
+        if isinstance(like, np.ndarray):
+            return self.tile_boxes, z
+        key = (like.device, like.dtype)
+        if key not in self._tensors:
+            import torch
+
+            self._tensors[key] = tuple(None if t is None else torch.as_tensor(t, dtype=like.dtype, device=like.device)
+                                       for t in (self.tile_boxes, z))
+        return self._tensors[key]
 
     @property
     def flat(self) -> bool:
@@ -113,33 +134,38 @@ class Terrain:
     def half_extent(self) -> tuple[float, float]:
         return 0.5 * self.rows * self.tile_size, 0.5 * self.cols * self.tile_size
 
-    def tile_of(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Index of the tile under each point, -1 outside the grid."""
+    def tile_of(self, x: Any, y: Any) -> Any:
+        """Index of the tile under each point, -1 outside the grid (numpy or torch)."""
+        xp = namespace(x)
         hx, hy = self.half_extent
-        r = np.floor((x + hx) / self.tile_size).astype(np.int64)
-        c = np.floor((y + hy) / self.tile_size).astype(np.int64)
+        r = xp.astype(xp.floor((x + hx) / self.tile_size), xp.int64)
+        c = xp.astype(xp.floor((y + hy) / self.tile_size), xp.int64)
         inside = (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
-        return np.where(inside, r * self.cols + c, -1)
+        return xp.where(inside, r * self.cols + c, -1)
 
-    def height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
-        """Exact ground height under world points (x, y), any matching shapes, float64."""
-        x = np.asarray(x, dtype=np.float64)
-        y = np.asarray(y, dtype=np.float64)
-        h = np.zeros(np.broadcast(x, y).shape)
+    def height(self, x: Any, y: Any) -> Any:
+        """Exact ground height under world points (x, y), any matching shapes: float64 numpy for numbers and
+        numpy arrays; for torch tensors a tensor of their dtype on their device (no host copy)."""
+        if not hasattr(x, "detach"):  # anything but a torch tensor: float64 numpy, as it always was
+            x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+        xp = namespace(x)
+        boxes, z = self._tables(x)
+        h = xp.zeros_like(x)
         if len(self.boxes):
-            h = np.maximum(h, self._box_height(x, y))
+            h = xp.maximum(h, self._box_height(x, y, boxes))
         if self.hfield is not None:
             inside = self.hfield.contains(x, y)
-            h = np.where(inside, np.maximum(h, self.hfield.height(x, y)), h)
+            h = xp.where(inside, xp.maximum(h, self.hfield.height(x, y, z)), h)
         return h
 
-    def _box_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def _box_height(self, x: Any, y: Any, tile_boxes: Any) -> Any:
+        xp = namespace(x)
         tile = self.tile_of(x, y)
-        b = self.tile_boxes[np.maximum(tile, 0)]  # (..., k, 5): x0 x1 y0 y1 top
+        b = tile_boxes[xp.clip(tile, 0, None)]  # (..., k, 5): x0 x1 y0 y1 top
         xe, ye = x[..., None], y[..., None]
         inside = (xe > b[..., 0]) & (xe < b[..., 1]) & (ye > b[..., 2]) & (ye < b[..., 3])
-        top = np.where(inside, b[..., 4], 0.0).max(axis=-1, initial=0.0)
-        return np.where(tile >= 0, top, 0.0)
+        top = xp.max(xp.where(inside, b[..., 4], 0.0), axis=-1)  # every tile has k >= 1 (padded) boxes
+        return xp.where(tile >= 0, top, 0.0)
 
     def _group_boxes(self) -> np.ndarray:
         # each box lies inside one tile: group them per tile, padded with boxes that contain nothing

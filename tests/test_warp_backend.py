@@ -102,10 +102,13 @@ def test_a_robot_dropped_on_rough_ground_lands_as_on_the_mujoco_backend(kind: st
     assert wp["feet_heights"].min() > -0.01  # ... where the height query says the ground is
 
 
-def test_the_named_state_is_filled_on_the_warp_device_without_a_host_copy_per_step() -> None:
+@pytest.mark.parametrize("kind", ["plane", "wave"])
+def test_the_named_state_is_filled_on_the_warp_device_without_a_host_copy_per_step(kind: str) -> None:
     from .test_device_path import HostCopyCounter
 
-    backend = WarpBackend(plane_sim("warp"))
+    terrain = TerrainSpec(type=kind, rows=1, cols=1, tile_size=6.0, difficulty=1.0)  # wave: the ground query too
+    backend = WarpBackend(plane_sim("warp", terrain=terrain))
+    assert {"base_height", "feet_heights"} <= set(backend.state)  # entries that query the ground
     assert backend.fills_on_device and all(t.device == torch.device(backend.device) for t in backend.state.values())
     actions = [trot_action(k, backend.dt).repeat(ENVS, 1) for k in range(11)]
     backend.step(actions[0])  # the first step compiles what it needs
