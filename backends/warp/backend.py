@@ -130,8 +130,8 @@ class WarpBackend(MujocoBackend):
         if self._on_host:
             return contextlib.nullcontext()
         wp, current = self._wp, torch.cuda.current_stream(self.device)
-        if self._torch_stream is not current:
-            self._torch_stream, self._warp_stream = current, wp.stream_from_torch(current)
+        if self._torch_stream != current.cuda_stream:  # a new wrapper object per call: compare the handles
+            self._torch_stream, self._warp_stream = current.cuda_stream, wp.stream_from_torch(current)
         return wp.ScopedStream(self._warp_stream, sync_enter=False)
 
     def _record(self) -> Any:
