@@ -222,14 +222,9 @@ def finish_step(state: dict[str, Tensor], failed: Tensor, termination: Terminati
     """Terminations, time-outs and command resampling at the end of a policy step; invalid physics
     (``failed``) terminates those envs and is zeroed so rewards and observations stay finite until reset.
     ``nan_resets`` is an int, or a 0-d tensor for a state filled ``on_device``."""
-    nan_resets: int | Tensor
-    if failed.device.type == "cpu" and not on_device:
-        nan_resets = int(failed.sum())  # free on the host, and most steps need no zeroing then
-        if nan_resets:
-            for tensor in state.values():
-                tensor.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
-    else:  # a state filled on the device: asking whether any env failed would wait for the device
-        nan_resets = failed.sum()
+    # on the host the count is free and most steps need no zeroing; on a device, asking would wait for it
+    nan_resets: int | Tensor = failed.sum() if on_device else int(failed.sum())
+    if on_device or nan_resets:
         for tensor in state.values():
             tensor.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
     ended = terminated(termination, state) | failed
@@ -262,6 +257,11 @@ def like(reference: Any, value: Any) -> Any:
     if isinstance(reference, np.ndarray):
         return value
     return torch.as_tensor(value, dtype=reference.dtype, device=reference.device)
+
+
+def store(target: Any, rows: Any, value: Any) -> None:
+    """``target[rows] = value``: numpy casts on assignment, a tensor is cast to the target's dtype first."""
+    target[rows] = value if isinstance(value, np.ndarray) else value.to(target.dtype)
 
 
 @dataclass(frozen=True)
@@ -506,12 +506,6 @@ class BackendCore:
                                                           ("default_joint_pos", "soft_lo", "soft_hi", "foot_radius")))
         return self._device_constants[key]
 
-    def _ground(self, x: Any, y: Any) -> Any:
-        """Ground height under world points, in the kind of ``x`` (a flat ground needs no host trip)."""
-        if self.terrain.flat:
-            return x * 0.0
-        return self.terrain.height(x, y)
-
     def _joint_entry(self, source: str, q: Any, qd: Any, torques: Any) -> Any:
         """A joint-space entry of either fill, by its source name (None: not a joint-space source)."""
         if source == "joint_pos":
@@ -540,8 +534,7 @@ class BackendCore:
             value = self._joint_entry(src, raw.q, raw.qd, raw.torques)
             if value is None:
                 value = object_entry(src, var.target, raw)
-            value = value.reshape(s[name][rows].shape)
-            s[name][rows] = value if isinstance(value, np.ndarray) else value.to(s[name].dtype)
+            store(s[name], rows, value.reshape(s[name][rows].shape))
 
     def _fill(self, rows: np.ndarray | slice, raw: RawReadout) -> None:
         """The legged fill: the instantaneous entries of the state for ``rows`` from the simulator's raw
@@ -553,8 +546,7 @@ class BackendCore:
 
         def put(name: str, value: Callable[[], Any]) -> None:
             if name in s:
-                v = value()
-                s[name][rows] = v if isinstance(v, np.ndarray) else v.to(s[name].dtype)
+                store(s[name], rows, value())
 
         put("base_pos", lambda: pos)
         put("base_lin_vel_world", lambda: raw.lin_vel_world)
@@ -565,7 +557,7 @@ class BackendCore:
         put("base_rpy", lambda: rpy(quat))
         put("base_flip_rpy", lambda: flip_rpy(quat))
         if "ground_height" in s or "base_height" in s:
-            ground = self._ground(pos[:, 0], pos[:, 1])
+            ground = self.terrain.height(pos[:, 0], pos[:, 1])
             put("ground_height", lambda: ground[:, None])
             put("base_height", lambda: (pos[:, 2] - ground)[:, None])
 
@@ -575,7 +567,7 @@ class BackendCore:
         put("feet_contact_forces", lambda: raw.foot_force)
         put("feet_contacts", lambda: contact)
         r, foot_pos, foot_vel, foot_ang = self._constants(pos).foot_radius, raw.foot_pos, raw.foot_vel, raw.foot_ang
-        put("feet_heights", lambda: foot_pos[:, :, 2] - r - self._ground(foot_pos[:, :, 0], foot_pos[:, :, 1]))
+        put("feet_heights", lambda: foot_pos[:, :, 2] - r - self.terrain.height(foot_pos[:, :, 0], foot_pos[:, :, 1]))
         # velocity of the sphere's lowest point: v + w x (0, 0, -r)
         put("feet_slip_speed", lambda: xp.hypot(foot_vel[:, :, 0] - r * foot_ang[:, :, 1],
                                                 foot_vel[:, :, 1] + r * foot_ang[:, :, 0]) * contact)

@@ -122,11 +122,6 @@ class Terrain:
         return self._tensors[key]
 
     @property
-    def flat(self) -> bool:
-        """No boxes and no height field: the ground is z = 0 everywhere."""
-        return not len(self.boxes) and self.hfield is None
-
-    @property
     def num_tiles(self) -> int:
         return self.rows * self.cols
 
