@@ -148,6 +148,22 @@ def test_a_killed_sweep_resumes_its_trials_from_their_checkpoints(tmp_path: Path
     assert sweep.load("plane-ppo-s1").state == "evaluated"
 
 
+def test_a_sweep_asked_for_more_iterations_trains_its_evaluated_trials_on(tmp_path: Path) -> None:
+    path = tiny_sweep(tmp_path, 'ppo = ["preference.enabled=false"]', extra="iterations = 2")
+    folder = tmp_path / "sweep"
+    assert lapp("sweep", str(path), "--dir", str(folder)).returncode == 0
+    sweep = SweepDir(folder)
+    run = sweep.load("plane-ppo-s0").run
+    longer = lapp("sweep", str(path), "--dir", str(folder), "--set", "sweep.iterations=4")
+    assert longer.returncode == 0, longer.stdout + longer.stderr
+    assert "1 trained to fewer than 4 iterations" in longer.stdout and "1 evaluated" in longer.stdout
+    trial = sweep.load("plane-ppo-s0")
+    assert trial.run == run and trial.state == "evaluated" and len(trial.sessions) == 2  # the same run, on
+    assert [r["iteration"] for r in sweep.load_eval("plane-ppo-s0")] == [2, 4]  # only the new one evaluated
+    again = lapp("sweep", str(path), "--dir", str(folder), "--set", "sweep.iterations=4")
+    assert "1 already evaluated" in again.stdout and "fewer than" not in again.stdout
+
+
 def test_kill_of_a_sweep_stops_its_trials_at_a_checkpoint_and_a_rerun_finishes_them(tmp_path: Path) -> None:
     path = tiny_sweep(tmp_path, 'ppo = ["preference.enabled=false"]', seeds="[0, 1]", iterations=40, parallel=1)
     folder = tmp_path / "sweep"

@@ -121,15 +121,19 @@ def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str
     # the folder keeps the sweep as it runs: with the overrides, and the warm-start source as resolved
     as_run = dumps_sweep(spec) if overrides or spec.sweep.init_from else file.read_text(encoding="utf-8")
     trials = sweep.create(as_run, trials)
+    from lapp_cli.sweep.runner import extend, run_local, run_ray
+
+    longer = extend(spec, sweep, trials)
     done = sum(t.state == "evaluated" for t in trials)
     _say(console, f"sweep {spec.sweep.name}: {len(trials)} trials ({done} already evaluated) in {folder}")
+    if longer:
+        _say(console, f"  {len(longer)} trained to fewer than {spec.sweep.iterations} iterations: they go on "
+             f"from their newest checkpoints ({', '.join(t.id for t in longer)})")
 
     def report(result: dict) -> None:
         lines = (result.get("error") or "").strip().splitlines()
         extra = f": {lines[-1][:200]}" if lines else ""
         _say(console, f"  {result['id']}: {result['state']}{extra}")
-
-    from lapp_cli.sweep.runner import run_local, run_ray
 
     try:
         results = (run_ray(spec, sweep, trials, ray, report) if ray else run_local(spec, sweep, trials, report))

@@ -125,6 +125,21 @@ def _point(meta: dict[str, Any]) -> Point:
                  int(labels) if isinstance(labels, int) else 0)
 
 
+def extend(spec: SweepSpec, sweep: SweepDir, trials: list[Trial]) -> list[Trial]:
+    """Trials trained (and maybe evaluated) to fewer iterations than the sweep now asks for: set to go on
+    training from their newest checkpoint, after which their new checkpoints are evaluated."""
+    goal, longer = spec.sweep.iterations, []
+    for trial in trials:
+        if goal is None or trial.state not in ("trained", "evaluated") or trial.run is None:
+            continue
+        points = checkpoint_points(Path(trial.run)) if Path(trial.run).is_dir() else []
+        if points and points[-1].iteration < goal:
+            trial.state = "stopped"
+            sweep.save(trial)
+            longer.append(trial)
+    return longer
+
+
 def spent(trial: Trial) -> float:
     """USD the trial's run has paid for labels so far (its newest complete checkpoint's count)."""
     from lapp_cli.training.rundir import RunDir, read_meta
