@@ -35,6 +35,7 @@ SPIN = ("pitch_rate", "flip_progress", "gravity_rotation")
 ATTITUDE = ("ang_vel_x", "ang_vel_z", "flip_roll_sq", "flip_yaw_sq", "gravity_y")
 ROTATION_BLIND = ("lin_vel_z_world_sq", "torques", "dof_acc", "base_ground_contact", "height_max")
 LANDING = ("flip_landed",)  # pays standing after the turn: 0 in the air
+OVERTURN = ("flip_overturn",)  # charges the turn past one flip
 # what tasks/backflip.toml had before: Euler roll and yaw, world-frame rates, the Euler pitch's progress
 EULER_REWARD = {"roll_rate_sq": -0.05, "yaw_rate_sq": -0.2, "roll_sq": -0.2, "yaw_sq": -1.0, "pitch_rate": 1.0,
                 "pitch_progress": 20.0, "gravity_rotation": 1.0}
@@ -125,7 +126,7 @@ def quarters(steps: int, dt: float) -> np.ndarray:
 
 
 def test_the_backflip_task_is_made_of_the_terms_sorted_here() -> None:
-    assert set(backflip_table()) == set(SPIN + ATTITUDE + ROTATION_BLIND + LANDING)
+    assert set(backflip_table()) == set(SPIN + ATTITUDE + ROTATION_BLIND + LANDING + OVERTURN)
 
 
 def test_spin_terms_pay_and_attitude_terms_cost_nothing_in_every_quarter_of_a_clean_flip(flips) -> None:
@@ -142,6 +143,9 @@ def test_spin_terms_pay_and_attitude_terms_cost_nothing_in_every_quarter_of_a_cl
         np.testing.assert_allclose(terms["flip_progress"][:-1], 20.0 * RATE * dt, rtol=1e-4)
         assert terms["flip_progress"].sum() == pytest.approx(20.0 * 2 * math.pi, rel=1e-4)
         assert np.abs(terms["flip_landed"]).max() == 0.0  # in the air
+        # only the last step's degree past the full turn costs (45 steps turn 361 deg)
+        assert np.all(terms["flip_overturn"][:-1] == 0.0)
+        assert terms["flip_overturn"][-1] == pytest.approx(-20.0 * math.radians(1.0), rel=0.05)
         for name in ATTITUDE:
             if motion == "yawed_flip" and name == "flip_yaw_sq":
                 continue  # the heading itself costs, and the same before and through the flip (below)
@@ -250,3 +254,26 @@ def test_standing_on_the_feet_after_the_turn_is_a_landing_and_before_it_is_not(f
     assert rewards(lifted, table, dt)["flip_landed"].sum() == 0.0  # upright after the turn, but in the air
     share = episode_metric("flip_landed", episode(steps), dt)
     assert share == pytest.approx(float((turned >= 330.0).sum()) / (FULL_TURN_STEPS + 1), abs=1e-9)
+
+
+def test_spinning_on_past_one_full_turn_costs_what_the_turn_paid(flips) -> None:
+    per_motion, dt = flips
+    table = backflip_table()
+    tumble, clean = rewards(per_motion["tumble"], table, dt), rewards(per_motion["flip"], table, dt)
+    second_turn = 2 * RATE * dt * FULL_TURN_STEPS - 2 * math.pi  # rad turned past the first full turn
+    assert tumble["flip_overturn"].sum() == pytest.approx(-20.0 * second_turn, rel=1e-4)
+    unwrapped = np.array([s["base_pitch_unwrapped"][0] for s in per_motion["tumble"]])
+    before = unwrapped[1:] > -2 * math.pi  # steps that end short of the full turn cost nothing
+    assert np.all(tumble["flip_overturn"][before] == 0.0)
+    # a tumble nets less than one clean flip: the second turn takes back about what flip_progress paid
+    spin = SPIN + OVERTURN
+    assert sum(tumble[n].sum() for n in spin) < sum(clean[n].sum() for n in spin) - 100.0
+    # the teacher's view: degrees past the turn, ~0 for the clean flip, the whole second turn for the tumble
+    assert episode_metric("flip_overturn", episode(per_motion["flip"]), dt) == pytest.approx(1.0, abs=0.2)
+    assert episode_metric("flip_overturn", episode(per_motion["tumble"]), dt) == pytest.approx(
+        math.degrees(second_turn), abs=0.5)
+    late = {k: v[FULL_TURN_STEPS // 2 + 5:] for k, v in episode(per_motion["tumble"]).items()}
+    assert episode_metric("flip_overturn", late, dt) == pytest.approx(
+        math.degrees(unwrapped[FULL_TURN_STEPS // 2 + 5] - unwrapped[-1]), abs=0.5)  # a segment inside turn 2
+    criteria = {c.name: c for c in load_task(TASKS / "backflip.toml").teacher.criteria}
+    assert criteria["flip_overturn"].weight == -criteria["backflip_rotation"].weight

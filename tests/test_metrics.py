@@ -152,6 +152,19 @@ def test_backflip_rotation_is_the_largest_drop_of_the_unwrapped_pitch_below_its_
     np.testing.assert_allclose(unwrapped_pitch(gravity_in_body(turns)), turns, atol=1e-6)
 
 
+@covers("flip_overturn")
+def test_overturn_is_the_turn_past_one_flip_from_upright_and_nothing_before_it():
+    turns = -np.linspace(0.0, 2.5 * np.pi, 200)  # 1.25 backward turns from upright
+    whole, first_part, second_part = turns[::2], turns[:100], turns[100:]  # to 450, to 224, from 226 deg
+    pitch = batch(*(p[:, None] for p in (whole, first_part, second_part, -whole)))
+    got = metric("flip_overturn", base_pitch_unwrapped=pitch)
+    past = np.degrees(-whole[-1]) - 360.0  # ~90 deg into the second turn
+    np.testing.assert_allclose(got, [past, 0.0, 90.0, 0.0], atol=1e-3)
+    half = metric("flip_overturn", base_pitch_unwrapped=pitch, turn_deg=180.0)
+    expected = [past + 180.0, np.degrees(-turns[99]) - 180.0, np.degrees(turns[100] - turns[-1]), 0.0]
+    np.testing.assert_allclose(half, expected, atol=1e-3)  # the third starts past 180 deg: all its turn counts
+
+
 @covers("flip_landed")
 def test_a_landing_is_standing_upright_on_three_feet_after_a_full_backward_turn():
     up, down = [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]

@@ -138,12 +138,13 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
             reward[now] = reward.pop(was)
         # on purpose since (issue 15): rotation paid up to one turn, and the landing after it
         reward["flip_landed"] = {"weight": 1.0}
+        reward["flip_overturn"] = {"weight": -20.0}  # and, since the 600-iteration runs, the turn past it costs
         for term in ("pitch_rate", "gravity_rotation"):  # the paper's spin terms too, from the review after
             reward[term]["max_turn"] = 2 * math.pi
         view["predictor"] = [v for v in view["predictor"] if v != "base_pitch_unwrapped"]
         view["features"] = [f for f in view["features"] if f[0] != "base_pitch_unwrapped"]
         view["criteria"] = [[c[0], c[1], {}, *c[3:]] if c[0] == "backflip_rotation" else c
-                            for c in view["criteria"] if c[0] != "flip_landed"]
+                            for c in view["criteria"] if c[0] not in ("flip_landed", "flip_overturn")]
     assert view == old
 
 

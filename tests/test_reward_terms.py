@@ -131,6 +131,9 @@ FORMULAS = {
     "flip_progress": ({"max_turn": 0.5},  # a floor inside the samples' spread, so the cap is exercised
                       lambda s: relu(np.maximum(s["last_base_pitch_unwrapped"][:, 0], -0.5)
                                      - np.maximum(s["base_pitch_unwrapped"][:, 0], -0.5))),
+    "flip_overturn": ({"max_turn": 0.5},  # a ceiling inside the samples' spread: only the turn past it counts
+                      lambda s: relu(np.minimum(s["last_base_pitch_unwrapped"][:, 0], -0.5)
+                                     - np.minimum(s["base_pitch_unwrapped"][:, 0], -0.5))),
     "flip_landed": ({"turn": 1.0, "margin": 0.2, "threshold": 0.0, "min_feet": 2},
                     lambda s: ((s["base_pitch_unwrapped"][:, 0] <= -0.8) & (s["projected_gravity"][:, 2] < 0.0)
                                & (s["feet_contacts"].sum(1) >= 2))),

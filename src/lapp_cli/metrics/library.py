@@ -190,6 +190,14 @@ def backflip_rotation(seg: Segment, dt: float, max_deg: float) -> np.ndarray:
     return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
 
 
+@METRICS.register(requires=("base_pitch_unwrapped",), turn_deg=360.0)
+def flip_overturn(seg: Segment, dt: float, turn_deg: float) -> np.ndarray:
+    """Largest backward rotation beyond ``turn_deg`` back from upright in the segment, degrees; >= 0: how
+    far a flip tumbled on into a second turn (0 for one clean flip or less)."""
+    pitch = np.minimum(_component(seg, "base_pitch_unwrapped", 0), -np.radians(turn_deg))
+    return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
+
+
 @METRICS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"),
                   turn_deg=360.0, margin_deg=30.0, threshold=0.8, min_feet=3)
 def flip_landed(seg: Segment, dt: float, turn_deg: float, margin_deg: float, threshold: float,

@@ -290,6 +290,16 @@ def flip_progress(state: State, max_turn: float) -> Tensor:
     return (last - state["base_pitch_unwrapped"][:, 0].clamp(min=floor)).clamp(min=0.0)
 
 
+@REWARD_TERMS.register(requires=("base_pitch_unwrapped", "last_base_pitch_unwrapped"), max_turn=2 * math.pi)
+def flip_overturn(state: State, max_turn: float) -> Tensor:
+    """Backward turn since the last policy step beyond ``max_turn`` rad from upright, rad (use a negative
+    weight): what ``flip_progress`` stops paying for, so that spinning on past one flip costs instead of
+    merely earning nothing and slowing down to land pays."""
+    ceiling = -max_turn
+    last = state["last_base_pitch_unwrapped"][:, 0].clamp(max=ceiling)
+    return (last - state["base_pitch_unwrapped"][:, 0].clamp(max=ceiling)).clamp(min=0.0)
+
+
 @REWARD_TERMS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"),
                        turn=2 * math.pi, margin=math.radians(30.0), threshold=0.8, min_feet=3)
 def flip_landed(state: State, turn: float, margin: float, threshold: float, min_feet: int) -> Tensor:
