@@ -138,7 +138,7 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
             reward[now] = reward.pop(was)
         # on purpose since (issue 15): rotation paid up to one turn, and the landing after it
         reward["flip_landed"] = {"weight": 1.0}
-        reward["flip_overturn"] = {"weight": -20.0}  # and, since the 600-iteration runs, the turn past it costs
+        reward["flip_overturn"] = {"weight": -20.0}  # and, since the capped runs tumbled, the turn past it costs
         for term in ("pitch_rate", "gravity_rotation"):  # the paper's spin terms too, from the review after
             reward[term]["max_turn"] = 2 * math.pi
         view["predictor"] = [v for v in view["predictor"] if v != "base_pitch_unwrapped"]
