@@ -178,6 +178,13 @@ def unwrapped_pitch(projected_gravity: np.ndarray) -> np.ndarray:
     return np.unwrap(np.arctan2(g[..., 0], -g[..., 2]), axis=-1)
 
 
+def _largest_backward_turn(seg: Segment, low_deg: float, high_deg: float) -> np.ndarray:
+    """Largest drop of ``base_pitch_unwrapped`` below its first step, counted only inside [low_deg, high_deg]
+    (degrees from upright), degrees, >= 0."""
+    pitch = np.clip(_component(seg, "base_pitch_unwrapped", 0), np.radians(low_deg), np.radians(high_deg))
+    return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
+
+
 @METRICS.register(requires=("base_pitch_unwrapped",), max_deg=math.inf)
 def backflip_rotation(seg: Segment, dt: float, max_deg: float) -> np.ndarray:
     """Largest backward (nose-up) rotation about the body's lateral (y) axis from the first step, degrees;
@@ -185,17 +192,14 @@ def backflip_rotation(seg: Segment, dt: float, max_deg: float) -> np.ndarray:
     counts full turns and ignores rolls and yaws) below its start: a sideways roll scores ~0.  With
     ``max_deg`` only the turn down to that many degrees back from upright counts (360: one flip, not a tumble).
     """
-    pitch = _component(seg, "base_pitch_unwrapped", 0)
-    pitch = np.maximum(pitch, -np.radians(max_deg))
-    return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
+    return _largest_backward_turn(seg, low_deg=-max_deg, high_deg=math.inf)
 
 
 @METRICS.register(requires=("base_pitch_unwrapped",), turn_deg=360.0)
 def flip_overturn(seg: Segment, dt: float, turn_deg: float) -> np.ndarray:
     """Largest backward rotation beyond ``turn_deg`` back from upright in the segment, degrees; >= 0: how
     far a flip tumbled on into a second turn (0 for one clean flip or less)."""
-    pitch = np.minimum(_component(seg, "base_pitch_unwrapped", 0), -np.radians(turn_deg))
-    return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
+    return _largest_backward_turn(seg, low_deg=-math.inf, high_deg=-turn_deg)
 
 
 @METRICS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"),

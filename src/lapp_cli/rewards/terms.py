@@ -254,6 +254,13 @@ def _within_turn(state: State, max_turn: float) -> Tensor:
     return state["last_base_pitch_unwrapped"][:, 0] > -max_turn
 
 
+def _backward_turn(state: State, low: float, high: float) -> Tensor:
+    """Backward turn since the last policy step counted only while ``base_pitch_unwrapped`` is in [low, high]
+    rad, >= 0: flip_progress counts the first turn from upright, flip_overturn what comes after it."""
+    last = state["last_base_pitch_unwrapped"][:, 0].clamp(min=low, max=high)
+    return (last - state["base_pitch_unwrapped"][:, 0].clamp(min=low, max=high)).clamp(min=0.0)
+
+
 @REWARD_TERMS.register(requires=("base_ang_vel", "last_base_pitch_unwrapped"), min_rate=-7.0, max_rate=5.0,
                        positive_scale=0.1, max_turn=math.inf)
 def pitch_rate(state: State, min_rate: float, max_rate: float, positive_scale: float, max_turn: float) -> Tensor:
@@ -285,9 +292,7 @@ def flip_progress(state: State, max_turn: float) -> Tensor:
     forward: the drop of ``base_pitch_unwrapped``, which counts on through full turns and ignores rolls and
     yaws, so it pays in every quarter of a backward flip (use a positive weight).  Only the turn down to
     ``-max_turn`` from upright counts: one flip pays, tumbling on through more turns does not."""
-    floor = -max_turn
-    last = state["last_base_pitch_unwrapped"][:, 0].clamp(min=floor)
-    return (last - state["base_pitch_unwrapped"][:, 0].clamp(min=floor)).clamp(min=0.0)
+    return _backward_turn(state, low=-max_turn, high=math.inf)
 
 
 @REWARD_TERMS.register(requires=("base_pitch_unwrapped", "last_base_pitch_unwrapped"), max_turn=2 * math.pi)
@@ -295,9 +300,7 @@ def flip_overturn(state: State, max_turn: float) -> Tensor:
     """Backward turn since the last policy step beyond ``max_turn`` rad from upright, rad (use a negative
     weight): what ``flip_progress`` stops paying for, so that spinning on past one flip costs instead of
     merely earning nothing and slowing down to land pays."""
-    ceiling = -max_turn
-    last = state["last_base_pitch_unwrapped"][:, 0].clamp(max=ceiling)
-    return (last - state["base_pitch_unwrapped"][:, 0].clamp(max=ceiling)).clamp(min=0.0)
+    return _backward_turn(state, low=-math.inf, high=-max_turn)
 
 
 @REWARD_TERMS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"),
