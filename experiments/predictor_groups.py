@@ -1,0 +1,58 @@
+"""What a run's preference predictor rewards, in its teacher's own terms.
+
+Scores every segment of a checkpoint's labelled dataset with the teacher's criteria (the run's spec) and
+with the checkpoint's predictor, then prints, for each group of segments picked by a criterion threshold,
+how many there are, their mean r_p per step and their mean criteria:
+
+    python experiments/predictor_groups.py RUN/checkpoints/000450 \
+        --where 'backflip_rotation>90' --where 'flip_overturn>90' --where 'flip_landed>0.1'
+"""
+
+from __future__ import annotations
+
+import argparse
+import operator
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lapp_cli.metrics.library import compute
+from lapp_cli.pairs import PairSet
+from lapp_cli.predictor.reward import PreferenceReward
+from lapp_cli.spec.loader import load_task
+
+COMPARE = {">": operator.gt, "<": operator.lt, ">=": operator.ge, "<=": operator.le}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", type=Path, help="a run's checkpoints/NNNNNN folder")
+    parser.add_argument("--where", action="append", default=[], help="CRITERION>VALUE (or <, >=, <=)")
+    args = parser.parse_args()
+    spec = load_task(args.checkpoint.parent.parent / "spec.toml", from_run=True)
+    pairs = PairSet.load(args.checkpoint / "dataset.npz")
+    predictor = PreferenceReward.load(args.checkpoint / "predictor")
+    segments = {name: v.reshape(-1, *v.shape[2:]) for name, v in pairs.segments.items()}  # both halves
+    dt = float(pairs.meta.get("dt", spec.sim.policy_dt))
+    criteria = {c.metric: compute(c.metric, segments, dt, c.params) for c in spec.teacher.criteria}
+    with torch.no_grad():
+        reward = predictor.segment_rewards(predictor.features(segments)).numpy().mean(axis=1)
+
+    groups = {"all": np.ones(len(reward), dtype=bool)}
+    for where in args.where:
+        match = re.fullmatch(r"(\w+)\s*(>=|<=|>|<)\s*(-?[\d.]+)", where)
+        if match is None or match[1] not in criteria:
+            parser.error(f"--where {where!r}: expected CRITERION>VALUE with one of {', '.join(criteria)}")
+        groups[where] = COMPARE[match[2]](criteria[match[1]], float(match[3]))
+    print(f"{len(reward)} segments of {pairs.segment_length} steps from {args.checkpoint}")
+    print(" | ".join(["group", "n", "r_p per step", *criteria]))
+    for label, member in groups.items():
+        cells = [f"{criteria[name][member].mean():.2f}" if member.any() else "-" for name in criteria]
+        mean_reward = f"{reward[member].mean():+.3f}" if member.any() else "-"
+        print(" | ".join([label, str(int(member.sum())), mean_reward, *cells]))
+
+
+if __name__ == "__main__":
+    main()
