@@ -21,6 +21,7 @@ import torch
 from lapp_cli.metrics.library import compute
 from lapp_cli.pairs import PairSet
 from lapp_cli.predictor.reward import PreferenceReward
+from lapp_cli.spec.errors import SpecError
 from lapp_cli.spec.loader import load_task
 
 COMPARE = {">": operator.gt, "<": operator.lt, ">=": operator.ge, "<=": operator.le}
@@ -31,9 +32,12 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path, help="a run's checkpoints/NNNNNN folder")
     parser.add_argument("--where", action="append", default=[], help="CRITERION>VALUE (or <, >=, <=)")
     args = parser.parse_args()
-    spec = load_task(args.checkpoint.parent.parent / "spec.toml", from_run=True)
-    pairs = PairSet.load(args.checkpoint / "dataset.npz")
-    predictor = PreferenceReward.load(args.checkpoint / "predictor")
+    try:  # run folders are shared: a missing or corrupt file is one line, not a traceback
+        spec = load_task(args.checkpoint.parent.parent / "spec.toml", from_run=True)
+        pairs = PairSet.load(args.checkpoint / "dataset.npz")
+        predictor = PreferenceReward.load(args.checkpoint / "predictor")
+    except (SpecError, OSError) as exc:
+        parser.error(str(exc))
     segments = {name: v.reshape(-1, *v.shape[2:]) for name, v in pairs.segments.items()}  # both halves
     dt = float(pairs.meta.get("dt", spec.sim.policy_dt))
     criteria = {c.metric: compute(c.metric, segments, dt, c.params) for c in spec.teacher.criteria}
