@@ -40,7 +40,7 @@ def main() -> None:
         parser.error(str(exc))
     segments = {name: v.reshape(-1, *v.shape[2:]) for name, v in pairs.segments.items()}  # both halves
     dt = float(pairs.meta.get("dt", spec.sim.policy_dt))
-    criteria = {c.metric: compute(c.metric, segments, dt, c.params) for c in spec.teacher.criteria}
+    criteria = {c.name: compute(c.metric, segments, dt, c.params) for c in spec.teacher.criteria}  # ungated
     with torch.no_grad():
         reward = predictor.segment_rewards(predictor.features(segments)).numpy().mean(axis=1)
 
