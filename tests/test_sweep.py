@@ -78,6 +78,24 @@ def test_a_sweep_expands_tasks_by_settings_by_seeds_with_the_sweep_overrides_fir
     assert trials[2].overrides == ["train.save_interval=25", "preference.enabled=false"]
 
 
+def test_a_setting_that_names_its_tasks_runs_on_those_only_and_an_unknown_one_is_refused(tmp_path: Path) -> None:
+    body = """
+        [sweep]
+        tasks = ["cadence_high", "cadence_low"]
+        seeds = [0]
+        [settings]
+        lapp = []
+        ppo = { set = ["preference.enabled=false"], tasks = ["cadence_high"] }
+        """
+    trials = expand(load_sweep(sweep_file(tmp_path, body)))
+    assert [t.id for t in trials] == ["cadence_high-lapp-s0", "cadence_high-ppo-s0", "cadence_low-lapp-s0"]
+    assert trials[1].overrides == ["preference.enabled=false"]
+    out = lapp("sweep", str(sweep_file(tmp_path, body.replace('tasks = ["cadence_high"]', 'tasks = ["plane"]'))),
+               "--dry-run")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "settings.ppo.tasks: 'plane' is not one of sweep.tasks" in out.stderr
+
+
 def test_a_bad_sweep_is_one_line_per_problem_before_any_trial_starts(tmp_path: Path) -> None:
     path = sweep_file(tmp_path, """
         [sweep]
@@ -162,6 +180,28 @@ def test_a_sweep_asked_for_more_iterations_trains_its_evaluated_trials_on(tmp_pa
     assert [r["iteration"] for r in sweep.load_eval("plane-ppo-s0")] == [2, 4]  # only the new one evaluated
     again = lapp("sweep", str(path), "--dir", str(folder), "--set", "sweep.iterations=4")
     assert "1 already evaluated" in again.stdout and "fewer than" not in again.stdout
+
+
+def test_a_metric_added_to_an_evaluated_sweep_is_evaluated_alone_without_training(tmp_path: Path) -> None:
+    path = tiny_sweep(tmp_path, 'ppo = ["preference.enabled=false"]')
+    folder = tmp_path / "sweep"
+    first = lapp("sweep", str(path), "--dir", str(folder), "--set", 'eval.metrics=["fall_rate"]')
+    assert first.returncode == 0, first.stdout + first.stderr
+    sweep = SweepDir(folder)
+    (row,) = sweep.load_eval("plane-ppo-s0")
+    assert "fall_rate" in row["metrics"] and "velocity_error" not in row["metrics"]
+    # a value no evaluation gives: it survives only if fall_rate is not evaluated again
+    row["metrics"]["fall_rate"] = {"mean": 0.123, "std": 0.0}
+    sweep.save_eval("plane-ppo-s0", [row])
+    more = lapp("sweep", str(path), "--dir", str(folder))  # the file's own metrics: velocity_tracking too
+    assert more.returncode == 0, more.stdout + more.stderr
+    assert "1 evaluated without every metric of eval.metrics" in more.stdout and "1 evaluated" in more.stdout
+    (row,) = sweep.load_eval("plane-ppo-s0")
+    assert row["metrics"]["fall_rate"] == {"mean": 0.123, "std": 0.0}
+    assert {"velocity_error", "forward_velocity"} <= set(row["metrics"])
+    assert len(sweep.load("plane-ppo-s0").sessions) == 1  # no training
+    again = lapp("sweep", str(path), "--dir", str(folder))
+    assert "1 already evaluated" in again.stdout and "without every metric" not in again.stdout
 
 
 def test_kill_of_a_sweep_stops_its_trials_at_a_checkpoint_and_a_rerun_finishes_them(tmp_path: Path) -> None:

@@ -121,14 +121,18 @@ def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str
     # the folder keeps the sweep as it runs: with the overrides, and the warm-start source as resolved
     as_run = dumps_sweep(spec) if overrides or spec.sweep.init_from else file.read_text(encoding="utf-8")
     trials = sweep.create(as_run, trials)
-    from lapp_cli.sweep.runner import extend, run_local, run_ray
+    from lapp_cli.sweep.runner import extend, needs_evaluation, run_local, run_ray
 
     longer = extend(spec, sweep, trials)
+    unmeasured = needs_evaluation(spec, sweep, trials)
     done = sum(t.state == "evaluated" for t in trials)
     _say(console, f"sweep {spec.sweep.name}: {len(trials)} trials ({done} already evaluated) in {folder}")
     if longer:
         _say(console, f"  {len(longer)} trained to fewer than {spec.sweep.iterations} iterations: they go on "
              f"from their newest checkpoints ({', '.join(t.id for t in longer)})")
+    if unmeasured:
+        _say(console, f"  {len(unmeasured)} evaluated without every metric of eval.metrics: their checkpoints are "
+             f"evaluated on the missing ones ({', '.join(t.id for t in unmeasured)})")
 
     def report(result: dict) -> None:
         lines = (result.get("error") or "").strip().splitlines()

@@ -150,20 +150,50 @@ def spent(trial: Trial) -> float:
     return (_point(read_meta(newest)).cost or 0.0) if newest is not None else 0.0
 
 
+def _wanted(spec: SweepSpec, run: Path) -> list[Point]:
+    ev = spec.eval
+    points = checkpoint_points(run)
+    return (points if ev.checkpoints == "all" else points[-1:] if ev.checkpoints == "latest"
+            else [p for p in points if p.iteration in set(ev.checkpoints)])
+
+
+def missing_metrics(spec: SweepSpec, row: dict[str, Any] | None) -> list[str]:
+    """The sweep's eval metrics an evaluated checkpoint's row lacks (all of them when it has no row), so a
+    metric added to the sweep file later is evaluated on its own, without training or re-evaluating the rest."""
+    from lapp_cli.evaluation.metrics import rows
+
+    if row is None:
+        return list(spec.eval.metrics)
+    if "all" in spec.eval.metrics:  # which rows `all` gives depends on the task: an evaluated row has them
+        return []
+    return [name for name in spec.eval.metrics if any(r.label not in row["metrics"] for r in rows(name))]
+
+
+def needs_evaluation(spec: SweepSpec, sweep: SweepDir, trials: list[Trial]) -> list[Trial]:
+    """Evaluated trials whose chosen checkpoints lack one of the sweep's eval metrics: set to evaluate those."""
+    reopened = []
+    for trial in trials:
+        if trial.state != "evaluated" or trial.run is None or not spec.eval.metrics or not Path(trial.run).is_dir():
+            continue
+        rows = {r["iteration"]: r for r in sweep.load_eval(trial.id)}
+        if any(missing_metrics(spec, rows.get(p.iteration)) for p in _wanted(spec, Path(trial.run))):
+            trial.state = "trained"
+            sweep.save(trial)
+            reopened.append(trial)
+    return reopened
+
+
 def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
-    """Evaluate the chosen checkpoints not evaluated yet; each result is saved as soon as it is in."""
+    """Evaluate the chosen checkpoints on the metrics they lack; each result is saved as soon as it is in."""
     ev = spec.eval
     if not ev.metrics or trial.run is None:
         return
-    rows = sweep.load_eval(trial.id)
-    done = {r["iteration"] for r in rows}
-    points = checkpoint_points(Path(trial.run))
-    wanted = (points if ev.checkpoints == "all" else points[-1:] if ev.checkpoints == "latest"
-              else [p for p in points if p[0] in set(ev.checkpoints)])
-    for iteration, saved, env_steps, _, labels in wanted:
-        if iteration in done:
+    rows = {r["iteration"]: r for r in sweep.load_eval(trial.id)}
+    for iteration, saved, env_steps, _, labels in _wanted(spec, Path(trial.run)):
+        names = missing_metrics(spec, rows.get(iteration))
+        if not names:
             continue
-        cmd = [*lapp_command(), "eval", trial.run, "--checkpoint", str(iteration), "--metric", ",".join(ev.metrics),
+        cmd = [*lapp_command(), "eval", trial.run, "--checkpoint", str(iteration), "--metric", ",".join(names),
                "--episodes", str(ev.episodes), "--json", *(["--command", repr(ev.command)] if ev.command is not None
                                                             else [])]
         out = _run(cmd, thread_env(spec.sweep.threads))
@@ -172,9 +202,10 @@ def _evaluate(trial: Trial, spec: SweepSpec, sweep: SweepDir) -> None:
         if out.returncode != 0:
             raise RuntimeError(f"lapp eval of checkpoint {iteration} failed: {out.stderr.strip()[-300:]}")
         metrics = {name: {k: s[k] for k in ("mean", "std")} for name, s in json.loads(out.stdout)["metrics"].items()}
-        rows.append({"iteration": iteration, "env_steps": env_steps, "labels": labels,
-                     "minutes": trial.active_seconds(saved) / 60.0, "metrics": metrics})
-        sweep.save_eval(trial.id, rows)
+        row = rows.setdefault(iteration, {"iteration": iteration, "env_steps": env_steps, "labels": labels,
+                                          "minutes": trial.active_seconds(saved) / 60.0, "metrics": {}})
+        row["metrics"].update(metrics)
+        sweep.save_eval(trial.id, list(rows.values()))
 
 
 def close_killed_session(trial: Trial) -> None:

@@ -11,6 +11,8 @@
     [settings]                           # name = the --set overrides of that setting
     lapp = []
     ppo = ["preference.enabled=false"]
+    # or a table: the setting on some of the tasks only (a baseline that reads no prompt runs once)
+    # ppo = { set = ["preference.enabled=false"], tasks = ["cadence_high"] }
 
     [eval]
     metrics = ["velocity_tracking", "gait", "fall_rate"]
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 
@@ -78,21 +80,33 @@ class SweepInfo(Strict):
         return value
 
 
+class Setting(Strict):
+    set: list[str] = Field(default_factory=list, description="the setting's --set overrides")
+    tasks: list[str] | None = Field(None, min_length=1, description="the sweep's tasks it runs on (None: all)")
+
+
 class SweepSpec(Strict):
     sweep: SweepInfo = Field(description="tasks, seeds, iterations and per-trial resources")
-    settings: dict[str, list[str]] = Field(default_factory=lambda: {"default": []},
-                                           description="setting name = its --set overrides")
+    settings: dict[str, Setting] = Field(default_factory=lambda: {"default": Setting()},
+                                         description="setting name = its --set overrides, or "
+                                         "{set = [...], tasks = [...]} to run it on some tasks only")
     eval: SweepEval = Field(default_factory=SweepEval, description="evaluation of every finished trial")
 
-    @field_validator("settings")
+    @field_validator("settings", mode="before")
     @classmethod
-    def _names(cls, value: dict[str, list[str]]) -> dict[str, list[str]]:
-        if not value:
+    def _names(cls, value: Any) -> Any:
+        if not isinstance(value, dict) or not value:
             raise ValueError("give at least one setting (a name = [] runs the task file as it is)")
         for name in value:
             if not name.replace("_", "").replace("-", "").isalnum():
                 raise ValueError(f"setting name {name!r}: letters, digits, '-' and '_' only")
-        return value
+        return {name: {"set": v} if isinstance(v, list) else v for name, v in value.items()}
+
+    def cells(self) -> list[tuple[str, str, list[str]]]:
+        """(task, setting name, the setting's overrides) of every cell, tasks first; a setting that names its
+        tasks only on those."""
+        return [(task, name, setting.set) for task in self.sweep.tasks for name, setting in self.settings.items()
+                if setting.tasks is None or task in setting.tasks]
 
     @property
     def parallel(self) -> int:
@@ -119,6 +133,12 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> SweepSpe
                        err["msg"].removeprefix("Value error, "))
             problems.append(SpecError(path, key, message))
         raise SpecError.many(problems) from None
+    problems = [SpecError(path, f"settings.{name}.tasks", f"{task!r} is not one of sweep.tasks "
+                          f"({', '.join(spec.sweep.tasks)})")
+                for name, setting in spec.settings.items() for task in setting.tasks or []
+                if task not in spec.sweep.tasks]
+    if problems:
+        raise SpecError.many(problems)
     if spec.sweep.name is None:
         spec.sweep.name = path.stem
     return spec

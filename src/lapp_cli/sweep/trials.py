@@ -46,13 +46,13 @@ class Trial:
 
 
 def expand(spec: SweepSpec) -> list[Trial]:
-    """Tasks x settings x seeds, in that order; ids are TASK-SETTING-sSEED."""
+    """Tasks x settings x seeds, in that order (a setting that names its tasks only on those); ids are
+    TASK-SETTING-sSEED."""
     trials = []
-    for task in spec.sweep.tasks:
-        for setting, overrides in spec.settings.items():
-            for seed in spec.sweep.seeds:
-                trials.append(Trial(id=f"{Path(task).stem}-{setting}-s{seed}", task=task, setting=setting,
-                                    seed=seed, overrides=[*spec.sweep.set, *overrides]))
+    for task, setting, overrides in spec.cells():
+        for seed in spec.sweep.seeds:
+            trials.append(Trial(id=f"{Path(task).stem}-{setting}-s{seed}", task=task, setting=setting,
+                                seed=seed, overrides=[*spec.sweep.set, *overrides]))
     ids = [t.id for t in trials]
     twice = sorted({i for i in ids if ids.count(i) > 1})
     if twice:
