@@ -95,7 +95,9 @@ class SweepSpec(Strict):
     @field_validator("settings", mode="before")
     @classmethod
     def _names(cls, value: Any) -> Any:
-        if not isinstance(value, dict) or not value:
+        if not isinstance(value, dict):
+            raise ValueError("a table: setting name = its --set overrides")
+        if not value:
             raise ValueError("give at least one setting (a name = [] runs the task file as it is)")
         for name in value:
             if not name.replace("_", "").replace("-", "").isalnum():
