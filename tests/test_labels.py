@@ -11,6 +11,7 @@ from lapp_cli.labels import LabelContext, ReplyError, majority, make_labeller, p
 from lapp_cli.labels.replay import ReplayLabeller
 from lapp_cli.labels.scripted import ScriptedLabeller, ScriptedTeacher
 from lapp_cli.labels.vote import count_votes
+from lapp_cli.metrics.library import compute
 from lapp_cli.pairs import PairSet
 from lapp_cli.spec import load_task
 from lapp_cli.spec.models import CriterionSpec, TeacherSpec
@@ -140,6 +141,20 @@ def test_cadence_high_prefers_more_touchdowns_and_cadence_low_fewer() -> None:
     quick, slow = walk(2, contacts=trot(4)), walk(2, contacts=trot(16))
     assert labels_for("cadence_high", quick, slow).tolist() == [0.0, 0.0]
     assert labels_for("cadence_low", quick, slow).tolist() == [1.0, 1.0]
+
+
+def test_the_gait_teachers_prefer_walking_as_commanded_over_standing_or_stepping_in_place() -> None:
+    # each prompt judges the gait "when both walk near the command": all feet down is a perfect sync error and
+    # a zero cadence, and stepping in place a high cadence, yet neither moves as commanded
+    standing = walk(1, vx=0.0, command=1.5, contacts=np.ones((T, 4)))
+    in_place = walk(1, vx=0.0, command=1.5, contacts=trot(4))
+    assert labels_for("bounding", standing, walk(1, vx=1.5, command=1.5, contacts=trot(8))).tolist() == [1.0]
+    assert labels_for("cadence_low", standing, walk(1, vx=1.5, command=1.5, contacts=trot(8))).tolist() == [1.0]
+    assert labels_for("cadence_high", in_place, walk(1, vx=1.5, command=1.5, contacts=trot(16))).tolist() == [1.0]
+    # the gate is the share of steps within 0.3 m/s of the command
+    half = walk(1, vx=1.5, command=1.5)
+    half["base_lin_vel"][0, : T // 2, 0] = 1.1
+    assert compute("on_command", half, DT).tolist() == [0.5]
 
 
 def test_plane_prefers_the_segment_that_tracks_the_command() -> None:

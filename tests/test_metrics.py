@@ -96,12 +96,15 @@ def test_foot_slip_only_counts_contact_steps():
                                [0.0])  # never in contact
 
 
-@covers("velocity_error", "forward_velocity", "lateral_velocity_abs", "yaw_rate_abs")
+@covers("velocity_error", "on_command", "forward_velocity", "lateral_velocity_abs", "yaw_rate_abs")
 def test_velocity_metrics():
     vel = batch([[1.0, 0.2, 0.0], [2.0, -0.4, 0.1]], [[1.5, 0.0, 0.0], [1.5, 0.0, 0.0]])
     cmd = batch([[1.5, 0.0, 0.0]] * 2, [[1.5, 0.0, 0.0]] * 2)
     ang = batch([[0.0, 0.0, 0.5], [0.0, 0.0, -1.5]], [[0.0, 0.0, 0.0]] * 2)
     np.testing.assert_allclose(metric("velocity_error", base_lin_vel=vel, command=cmd), [0.5, 0.0])
+    # share of steps within 0.3 m/s of the command (errors 0.5, 0.5 and 0, 0)
+    np.testing.assert_allclose(metric("on_command", base_lin_vel=vel, command=cmd), [0.0, 1.0])
+    np.testing.assert_allclose(metric("on_command", base_lin_vel=vel, command=cmd, tolerance=0.6), [1.0, 1.0])
     np.testing.assert_allclose(metric("forward_velocity", base_lin_vel=vel), [1.5, 1.5])
     np.testing.assert_allclose(metric("lateral_velocity_abs", base_lin_vel=vel), [0.3, 0.0], rtol=1e-6)
     np.testing.assert_allclose(metric("yaw_rate_abs", base_ang_vel=ang), [1.0, 0.0])

@@ -115,6 +115,14 @@ def velocity_error(seg: Segment, dt: float) -> np.ndarray:
     return np.abs(_component(seg, "base_lin_vel", 0) - _component(seg, "command", 0)).mean(axis=1)
 
 
+@METRICS.register(requires=("base_lin_vel", "command"), tolerance=0.3)
+def on_command(seg: Segment, dt: float, tolerance: float) -> np.ndarray:
+    """Share of steps whose |v_x - command v_x| is at most ``tolerance`` m/s: a gait criterion gated on it
+    judges the gait only while the robot moves as commanded, so standing still earns no gait credit."""
+    error = np.abs(_component(seg, "base_lin_vel", 0) - _component(seg, "command", 0))
+    return (error <= tolerance).mean(axis=1)
+
+
 @METRICS.register(requires=("base_lin_vel",))
 def forward_velocity(seg: Segment, dt: float) -> np.ndarray:
     """Mean forward velocity v_x, m/s (body frame)."""
