@@ -117,6 +117,9 @@ def consumer_view(spec: TaskSpec) -> dict[str, typing.Any]:
     }
 
 
+GAIT_ON_COMMAND = {"bounding": "sync_error", "cadence_high": "cadence", "cadence_low": "cadence"}
+
+
 # --- behaviour unchanged --------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", sorted(SNAPSHOT))
@@ -131,6 +134,9 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
     if name == "plane":
         old["rest"]["task"]["description"] = PLANE_DESCRIPTION
     view = consumer_view(load_task(TASKS / f"{name}.toml"))
+    if name in GAIT_ON_COMMAND:  # on purpose since: the gait is judged on command, as the prompts stage it
+        view["criteria"] = [[c[0], c[1], c[2], "upright", 0.9, *c[5:]] if c[0] == GAIT_ON_COMMAND[name] else c
+                            for c in view["criteria"]]
     if name == "backflip":  # shown to the LLM on purpose since: the pitch counted through full turns
         view["llm"] = [v for v in view["llm"] if v[0] != "base_pitch_unwrapped"]
         reward = old["rest"]["reward"]  # on purpose since (issue 15): the same weights on terms a flip can't trip
