@@ -18,6 +18,8 @@ from pathlib import Path
 import pytest
 
 from lapp_cli.spec import load_task
+from lapp_cli.spec.errors import SpecError
+from lapp_cli.sweep.commands import check_trials
 from lapp_cli.sweep.report import load_summary, markdown
 from lapp_cli.sweep.runner import checkpoint_points, cost_share, schedule
 from lapp_cli.sweep.spec import load_sweep
@@ -96,6 +98,34 @@ def test_a_setting_that_names_its_tasks_runs_on_those_only_and_an_unknown_one_is
     assert "settings.ppo.tasks: 'plane' is not one of sweep.tasks" in out.stderr
 
 
+def test_a_trial_trained_before_its_task_file_changed_is_refused_not_mixed_in(tmp_path: Path) -> None:
+    path = sweep_file(tmp_path, """
+        [sweep]
+        tasks = ["bounding"]
+        seeds = [0]
+        [settings]
+        lapp = []
+        """)
+    spec = load_sweep(path)
+    trials = expand(spec)
+    check_trials(spec, trials, path)
+    before = trials[0].spec_digest
+    assert before is not None and len(before) == 64
+    longer = load_sweep(path, ["sweep.iterations=1500"])  # a longer sweep trains the same trials on
+    again = expand(longer)
+    check_trials(longer, again, path)
+    assert again[0].spec_digest == before
+    sweep = SweepDir(tmp_path / "s")
+    sweep.create("", trials)
+    changed = expand(spec)
+    changed[0].spec_digest = "0" * 64  # what the trial would train after an edit of tasks/bounding.toml
+    with pytest.raises(SpecError, match="trained on another version of task 'bounding'"):
+        sweep.create("", changed)
+    unknown = expand(spec)  # a trial of a folder from before digests is kept as it is
+    sweep.save(Trial(**{**vars(trials[0]), "spec_digest": None}))
+    assert sweep.create("", unknown)[0].spec_digest is None
+
+
 def test_a_bad_sweep_is_one_line_per_problem_before_any_trial_starts(tmp_path: Path) -> None:
     path = sweep_file(tmp_path, """
         [sweep]
@@ -122,7 +152,7 @@ def test_a_tiny_sweep_trains_evaluates_and_reports_with_the_thread_budget(tmp_pa
     sweep = SweepDir(folder)
     for trial_id, preference in (("plane-lapp-s0", True), ("plane-ppo-s0", False)):
         trial = sweep.load(trial_id)
-        assert trial.state == "evaluated" and len(trial.sessions) == 1
+        assert trial.state == "evaluated" and len(trial.sessions) == 1 and len(trial.spec_digest or "") == 64
         run_spec = load_task(Path(trial.run) / "spec.toml", from_run=True)
         # the per-trial budget: one MuJoCo thread and one torch thread, whatever the task file says
         assert run_spec.sim.solver.nthread == 1 and run_spec.train.torch_threads == 1

@@ -18,22 +18,40 @@ from lapp_cli.sweep.trials import SweepDir, Trial, expand
 if TYPE_CHECKING:
     from rich.console import Console
 
+    from lapp_cli.spec.models import TaskSpec
+
 
 def _say(console: Console, message: str) -> None:
     console.print(message, markup=False, highlight=False, soft_wrap=True)
 
 
+def spec_digest(task_spec: TaskSpec) -> str:
+    """What a trial trains, as a hash of its resolved spec: less its length (a longer sweep goes on in the same
+    run) and the places of files (a moved checkout is the same trial)."""
+    import hashlib
+
+    from lapp_cli.spec.loader import resolved_dict
+
+    data = resolved_dict(task_spec)
+    data["train"].pop("iterations", None)
+    data["train"].pop("run_dir", None)
+    data["task"].pop("plugins", None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
 def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
-    """Each trial's spec resolves (task found, every override valid); the warm-start source exists and fits."""
+    """Each trial's spec resolves (task found, every override valid); the warm-start source exists and fits.
+    Each trial gets its spec's digest, so a trial trained before its task file changed is not mixed in."""
     from lapp_cli.spec import load_task
     from lapp_cli.tasks import resolve_task
 
     problems: list[SpecError] = []
-    seen: set[tuple[str, str]] = set()
+    digests: dict[tuple[str, str], str] = {}
     for trial in trials:
-        if (trial.task, trial.setting) in seen:  # the seed changes nothing a spec check could catch
+        if (trial.task, trial.setting) in digests:  # the seed changes nothing a spec check could catch
+            trial.spec_digest = digests[(trial.task, trial.setting)]
             continue
-        seen.add((trial.task, trial.setting))
+        digests[(trial.task, trial.setting)] = ""
         overrides = [*trial.overrides, *thread_overrides(spec.sweep.threads)]
         if spec.sweep.iterations:
             overrides.append(f"train.iterations={spec.sweep.iterations}")
@@ -43,6 +61,7 @@ def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
                 from lapp_cli.training.init_from import check_fits, find_source
 
                 check_fits(find_source(spec.sweep.init_from, root=task_spec.train.run_dir), task_spec)
+            trial.spec_digest = digests[(trial.task, trial.setting)] = spec_digest(task_spec)
         except SpecError as exc:
             problems += [SpecError(file, f"settings.{trial.setting} ({trial.task})", str(p)) for p in exc.problems]
     if problems:

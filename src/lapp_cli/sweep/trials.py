@@ -35,6 +35,7 @@ class Trial:
     run: str | None = None
     sessions: list[list[float | None]] = field(default_factory=list)  # [start, end] epoch s of each training
     error: str | None = None
+    spec_digest: str | None = None  # what it trains (commands.spec_digest); None: a trial from before digests
 
     def active_seconds(self, until: float) -> float:
         """Seconds spent training before ``until`` (epoch s), over every session (resumes add up)."""
@@ -95,6 +96,10 @@ class SweepDir:
                     raise SpecError(self.trial_dir(trial.id) / "trial.json", None,
                                     f"trial {trial.id} ran with other settings ({old.overrides}); use another "
                                     "sweep name or folder for the changed sweep")
+                if None not in (old.spec_digest, trial.spec_digest) and old.spec_digest != trial.spec_digest:
+                    raise SpecError(self.trial_dir(trial.id) / "trial.json", None,
+                                    f"trial {trial.id} trained on another version of task {trial.task!r} (its "
+                                    "resolved spec changed since): use another --dir for the changed task")
                 out.append(old)
             else:
                 self.save(trial)
@@ -116,6 +121,7 @@ class SweepDir:
         try:
             trial = Trial(**data)
             ok = (isinstance(trial.seed, int) and trial.state in STATES and isinstance(trial.overrides, list)
+                  and (trial.spec_digest is None or isinstance(trial.spec_digest, str))
                   and all(isinstance(o, str) for o in trial.overrides)
                   and isinstance(trial.sessions, list)
                   and all(isinstance(s, list) and len(s) == 2 and isinstance(s[0], (int, float))
