@@ -460,11 +460,10 @@ EXPERIMENTS = sorted((ROOT / "experiments").glob("*.toml"))
 
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
 def test_every_shipped_experiment_is_a_valid_sweep(path: Path) -> None:
-    from lapp_cli.sweep.commands import check_trials
-
     spec = load_sweep(path)
     trials = expand(spec)
-    assert len(trials) == len(spec.sweep.tasks) * len(spec.settings) * len(spec.sweep.seeds) >= 6
+    cells = sum(len(s.tasks or spec.sweep.tasks) for s in spec.settings.values())  # a setting may name its tasks
+    assert len(trials) == cells * len(spec.sweep.seeds) >= 6
     check_trials(spec, trials, path)  # every task and override resolves
 
 
