@@ -119,11 +119,13 @@ def test_a_trial_trained_before_its_task_file_changed_is_refused_not_mixed_in(tm
     sweep.create("", trials)
     changed = expand(spec)
     changed[0].spec_digest = "0" * 64  # what the trial would train after an edit of tasks/bounding.toml
+    assert sweep.create("", changed)[0].spec_digest == "0" * 64  # it had not started: it trains the new spec
+    sweep.save(Trial(**{**vars(trials[0]), "state": "stopped", "run": str(tmp_path / "run")}))  # now it has
     with pytest.raises(SpecError, match="trained on another version of task 'bounding'"):
         sweep.create("", changed)
-    unknown = expand(spec)  # a trial of a folder from before digests is kept as it is
-    sweep.save(Trial(**{**vars(trials[0]), "spec_digest": None}))
-    assert sweep.create("", unknown)[0].spec_digest is None
+    sweep.save(Trial(**{**vars(trials[0]), "state": "stopped", "run": str(tmp_path / "run"), "spec_digest": None}))
+    kept = sweep.create("", changed)[0]  # a trial of a folder from before digests is taken as it is
+    assert kept.spec_digest is None and kept.state == "stopped"
 
 
 def test_a_bad_sweep_is_one_line_per_problem_before_any_trial_starts(tmp_path: Path) -> None:

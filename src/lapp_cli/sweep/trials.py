@@ -97,6 +97,10 @@ class SweepDir:
                                     f"trial {trial.id} ran with other settings ({old.overrides}); use another "
                                     "sweep name or folder for the changed sweep")
                 if None not in (old.spec_digest, trial.spec_digest) and old.spec_digest != trial.spec_digest:
+                    if old.run is None and old.state == "pending":  # never trained: it trains the new spec
+                        self.save(trial)
+                        out.append(trial)
+                        continue
                     raise SpecError(self.trial_dir(trial.id) / "trial.json", None,
                                     f"trial {trial.id} trained on another version of task {trial.task!r} (its "
                                     "resolved spec changed since): use another --dir for the changed task")
