@@ -46,12 +46,13 @@ def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
     from lapp_cli.tasks import resolve_task
 
     problems: list[SpecError] = []
-    digests: dict[tuple[str, str], str] = {}
+    digests: dict[tuple[str, str], str | None] = {}  # None: the cell's spec did not resolve
     for trial in trials:
-        if (trial.task, trial.setting) in digests:  # the seed changes nothing a spec check could catch
-            trial.spec_digest = digests[(trial.task, trial.setting)]
+        cell = (trial.task, trial.setting)
+        if cell in digests:  # the seed changes nothing a spec check could catch
+            trial.spec_digest = digests[cell]
             continue
-        digests[(trial.task, trial.setting)] = ""
+        digests[cell] = None
         overrides = [*trial.overrides, *thread_overrides(spec.sweep.threads)]
         if spec.sweep.iterations:
             overrides.append(f"train.iterations={spec.sweep.iterations}")
@@ -61,7 +62,7 @@ def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
                 from lapp_cli.training.init_from import check_fits, find_source
 
                 check_fits(find_source(spec.sweep.init_from, root=task_spec.train.run_dir), task_spec)
-            trial.spec_digest = digests[(trial.task, trial.setting)] = spec_digest(task_spec)
+            trial.spec_digest = digests[cell] = spec_digest(task_spec)
         except SpecError as exc:
             problems += [SpecError(file, f"settings.{trial.setting} ({trial.task})", str(p)) for p in exc.problems]
     if problems:
