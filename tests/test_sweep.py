@@ -275,9 +275,9 @@ def _group_alive(pgid: int) -> bool:
     return False
 
 
-def _synthetic_sweep(tmp_path: Path) -> SweepDir:
+def _synthetic_sweep(tmp_path: Path, name: str = "synthetic", criterion: bool = True) -> SweepDir:
     """Three seeds of two settings with known metric values at iterations 10, 20, 30."""
-    folder = tmp_path / "synthetic"
+    folder = tmp_path / name
     spec_text = textwrap.dedent("""
         [sweep]
         tasks = ["plane"]
@@ -287,10 +287,8 @@ def _synthetic_sweep(tmp_path: Path) -> SweepDir:
         slow = []
         [eval]
         metrics = ["velocity_tracking"]
-        [eval.criterion]
-        velocity_error = { max = 0.1 }
-        """)
-    path = tmp_path / "synthetic.toml"
+        """) + ("[eval.criterion]\nvelocity_error = { max = 0.1 }\n" if criterion else "")
+    path = tmp_path / f"{name}.toml"
     path.write_text(spec_text)
     sweep = SweepDir(folder)
     trials = sweep.create(spec_text, expand(load_sweep(path)))
@@ -331,6 +329,21 @@ def test_the_report_aggregates_seeds_and_the_time_to_criterion_exactly(tmp_path:
     assert "velocity_error" in json.loads(grouped.stdout)["cells"][0]["checkpoints"][-1]["metrics"]
     assert (tmp_path / "report" / "curves.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "report" / "report.json").read_text())["cells"][0]["to_criterion"]["reached"] == 2
+
+
+def test_a_cell_two_folders_share_gets_one_row_per_folder_named_by_its_folder(tmp_path: Path) -> None:
+    before = _synthetic_sweep(tmp_path, "before", criterion=False)
+    after = _synthetic_sweep(tmp_path, "after")
+    summary = load_summary([before.path, after.path])
+    assert [c["setting"] for c in summary["cells"]] == [f"fast ({before.path})", f"slow ({before.path})",
+                                                        f"fast ({after.path})", f"slow ({after.path})"]
+    table = markdown(summary)
+    # the folder without a criterion has no time to it; the one with it keeps its own
+    assert f"| plane | fast ({before.path}) | 3 | 30 | 0.113 ± 0.078 | – | – | – | – |" in table
+    assert f"| plane | fast ({after.path}) | 3 | 30 | 0.113 ± 0.078 | 2/3 | 6.0 | 3,000 | 300 |" in table
+    assert "Criterion: velocity_error ≤ 0.1" in table
+    # cells only one folder has keep their plain setting name
+    assert [c["setting"] for c in load_summary([after.path])["cells"]] == ["fast", "slow"]
 
 
 def test_a_damaged_sweep_folder_is_one_clear_error(tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -132,7 +133,7 @@ def markdown(summary: dict[str, Any]) -> str:
     """A summary table (the last iteration every seed of a cell reached) and one table per cell."""
     cells = summary["cells"]
     names = sorted({m for c in cells for p in c["checkpoints"] for m in p["metrics"]})
-    crit = bool(summary["criterion"])
+    crit = any("to_criterion" in c for c in cells)
     head = ["task", "setting", "seeds", "iteration", *names] + (["reached", "minutes (median)",
                                                                  "env steps (median)", "labels (median)"]
                                                                 if crit else [])
@@ -143,7 +144,9 @@ def markdown(summary: dict[str, Any]) -> str:
         row = [c["task"], c["setting"], str(len(c["seeds"])), "–" if last is None else
                f"{last['iteration']}" + ("" if last in full else f" ({last['seeds']} seeds)")]
         row += [_pm(None if last is None else last["metrics"].get(n)) for n in names]
-        if crit:
+        if crit and "to_criterion" not in c:  # a folder without a criterion, beside one with
+            row += ["–"] * 4
+        elif crit:
             t = c["to_criterion"]
             row += [f"{t['reached']}/{t['of']}",
                     "not reached" if t["minutes_median"] is None else f"{t['minutes_median']:.1f}",
@@ -224,15 +227,25 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
 
 
 def load_summary(paths: Sequence[Path], metrics: Sequence[str] | None = None) -> dict[str, Any]:
-    """One summary over one or more sweep folders (their cells side by side)."""
+    """One summary over one or more sweep folders (their cells side by side).
+
+    A task x setting that two folders share (the same method re-run after a change, say) keeps one row
+    per folder, its setting named with the folder it came from."""
     merged: dict[str, Any] | None = None
     for path in paths:
         spec, cells = load_cells(SweepDir(path))
         summary = summarize(spec, cells, metrics)
+        for cell in summary["cells"]:
+            cell["sweep_dir"] = str(path)
         if merged is None:
             merged = summary
         else:
             merged["cells"] += summary["cells"]
+            merged["criterion"] = merged["criterion"] or summary["criterion"]
             merged["sweep"] += f", {summary['sweep']}"
     assert merged is not None
+    shared = Counter((c["task"], c["setting"]) for c in merged["cells"])
+    for cell in merged["cells"]:
+        if shared[(cell["task"], cell["setting"])] > 1:
+            cell["setting"] = f"{cell['setting']} ({cell['sweep_dir']})"
     return merged
