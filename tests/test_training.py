@@ -133,6 +133,45 @@ def _wait_for(path: Path, timeout: float) -> None:
         time.sleep(0.2)
 
 
+def test_a_staggered_env_times_out_each_env_once_at_its_own_step_then_at_the_limit() -> None:
+    from lapp_cli.env import TaskEnv
+
+    # no termination: every episode ends at a time-out, so the steps they end at are the stagger alone
+    spec = load_task(TASKS / "plane.toml", [*SMALL, "sim.episode_length_s=0.4", "sim.termination.base_contact=false"])
+    env = TaskEnv(spec, obs_noise=False)
+    limit, still = env.max_episode_length, torch.zeros(env.num_envs, env.num_actions)
+
+    def time_out_steps(steps: int) -> list[list[int]]:
+        seen: list[list[int]] = [[] for _ in range(env.num_envs)]
+        for k in range(1, steps + 1):
+            out = env.step(still)
+            assert not out.terminated.any(), "a standing robot fell: the time-outs below mean nothing"
+            for i in out.time_outs.nonzero().flatten().tolist():
+                seen[i].append(k)
+        return seen
+
+    try:
+        assert time_out_steps(2 * limit) == [[limit, 2 * limit]] * env.num_envs  # in step, as a resume starts
+        env.stagger_episodes(seed=3)
+        staggered = time_out_steps(2 * limit)
+    finally:
+        env.close()
+    firsts = [steps[0] for steps in staggered]
+    assert all(1 <= f <= limit for f in firsts) and len(set(firsts)) >= env.num_envs // 2
+    assert all(steps == [steps[0], steps[0] + limit] for steps in staggered)  # then whole episodes
+
+
+def test_a_resumed_run_staggers_its_first_episodes_and_a_fresh_one_does_not(tmp_path: Path) -> None:
+    trainer = make_trainer(tmp_path, "train.iterations=2", "preference.enabled=false")
+    trainer.train()
+    assert trainer.env._first_cut is None
+    spec = load_task(trainer.run.spec_file, ["train.iterations=3"])
+    resumed = Trainer(spec, trainer.run, log=lambda _msg: None)
+    resumed.train(resume_from=trainer.run.latest_checkpoint())
+    cut = resumed.env._first_cut
+    assert cut is not None and len(set(cut.tolist())) > 1 and int(cut.max()) <= resumed.env.max_episode_length
+
+
 def test_sigkill_then_resume_restores_state_and_pays_nothing_twice(tmp_path: Path) -> None:
     runs, cache = tmp_path / "runs", tmp_path / "cache"
     env = {**os.environ, "LAPP_TEST_KEY": "sk-loopback-test"}

@@ -111,6 +111,7 @@ class TaskEnv:
         self.reward = RewardComposer(spec.reward, self.dt)
         self.listeners: list[StepListener] = []
         self.episode_length = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self._first_cut: Tensor | None = None  # per env, the step its current episode ends at (stagger_episodes)
         self.nan_resets = 0
         self.physics_seconds = 0.0  # wall time inside backend.step (for the time shares lapp train reports)
         self.backend.reset()
@@ -142,12 +143,29 @@ class TaskEnv:
         self._critic_obs = self._build_critic()
         return self._obs, self._critic_obs
 
+    def stagger_episodes(self, seed: int) -> None:
+        """End each env's current episode at its own random step of the time limit, as a time-out.
+
+        A run resumed from a checkpoint (or warm-started from another run's policy) starts every env at
+        once; a policy that no longer falls would then time them all out on the same step, every episode
+        length, and PPO would see every env respawn in the same iteration. An uninterrupted run has
+        desynchronised them by its early falls; this spreads the first time-outs instead (legged_gym's
+        random initial episode length, without changing the episode clock the task reads)."""
+        import torch
+
+        generator = torch.Generator().manual_seed(seed)
+        cut = torch.randint(1, self.max_episode_length + 1, (self.num_envs,), generator=generator)
+        self._first_cut = cut.to(self.device)
+
     def step(self, actions: Tensor) -> EnvStep:
         start = time.perf_counter()
         result = self.backend.step(actions.to(self.device))
         self.physics_seconds += time.perf_counter() - start
         reward, _ = self.reward(self.state)
-        dones = result.terminated | result.time_outs
+        time_outs = result.time_outs
+        if self._first_cut is not None:
+            time_outs = time_outs | ((self.episode_length + 1 >= self._first_cut) & ~result.terminated)
+        dones = result.terminated | time_outs
         for listener in self.listeners:
             listener.on_step(self.state, dones)
         self.episode_length += 1
@@ -162,6 +180,8 @@ class TaskEnv:
             log["/episode/length_s"] = self.episode_length[ids].float().mean() * self.dt
             log["/episode/fall_rate"] = result.terminated[ids].float().mean()
             self.episode_length[ids] = 0
+            if self._first_cut is not None:  # a staggered first episode is over: the time limit again
+                self._first_cut[ids] = self.max_episode_length
             self.backend.reset(ids)
             for listener in self.listeners:
                 listener.on_reset(ids)
@@ -169,7 +189,7 @@ class TaskEnv:
             log["/sim/nan_resets"] = float(nan)
         self._obs = self.obs_builder(self.state, noise=self.obs_noise)
         self._critic_obs = self._build_critic()
-        return EnvStep(self._obs, self._critic_obs, reward, result.terminated, result.time_outs, log)
+        return EnvStep(self._obs, self._critic_obs, reward, result.terminated, time_outs, log)
 
     def close(self) -> None:
         self.backend.close()

@@ -121,6 +121,9 @@ class Trainer:
                      f"{self.iteration + 2}")
         elif spec.train.init_from is not None:
             self.init_from_source()
+        if resume_from is not None or spec.train.init_from is not None:
+            # a policy that already walks would time every env out on one step, every episode, from here
+            self.env.stagger_episodes(seed=spec.sim.seed + self.iteration + 1)
         schedule.make_labeller()
         self.logger.open()
         stop = _StopFlag()
