@@ -20,7 +20,7 @@ import pytest
 from lapp_cli.spec import load_task
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.sweep.commands import check_trials
-from lapp_cli.sweep.report import load_summary, markdown
+from lapp_cli.sweep.report import load_summary, markdown, metric_curve
 from lapp_cli.sweep.runner import checkpoint_points, cost_share, schedule
 from lapp_cli.sweep.spec import load_sweep
 from lapp_cli.sweep.trials import SweepDir, Trial, expand
@@ -344,6 +344,17 @@ def test_a_cell_two_folders_share_gets_one_row_per_folder_named_by_its_folder(tm
     assert "Criterion: velocity_error ≤ 0.1" in table
     # cells only one folder has keep their plain setting name
     assert [c["setting"] for c in load_summary([after.path])["cells"]] == ["fast", "slow"]
+
+
+def test_a_curve_leaves_out_a_checkpoint_only_some_seeds_were_evaluated_at(tmp_path: Path) -> None:
+    sweep = _synthetic_sweep(tmp_path)
+    stopped = sweep.load_eval("plane-fast-s0")  # seed 0 was stopped at 13 and that checkpoint evaluated
+    stopped.insert(1, {**stopped[0], "iteration": 13, "metrics": {"velocity_error": {"mean": 9.0, "std": 0.0}}})
+    sweep.save_eval("plane-fast-s0", stopped)
+    fast = load_summary([sweep.path])["cells"][0]
+    assert [p["iteration"] for p in fast["checkpoints"]] == [10, 13, 20, 30]  # the table keeps it, with 1 seed
+    steps, mean, _ = metric_curve(fast, "velocity_error")
+    assert steps == [10, 20, 30] and mean[-1] == pytest.approx((0.05 + 0.09 + 0.2) / 3)
 
 
 def test_a_damaged_sweep_folder_is_one_clear_error(tmp_path: Path) -> None:

@@ -170,6 +170,19 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def metric_curve(cell: dict[str, Any], metric: str) -> tuple[list[int], Any, Any] | None:
+    """(iterations, mean, std) of a cell's metric where every seed that has it was evaluated: as the reward
+    curves, on the iterations all seeds logged (a trial stopped at 253 is one seed's point, not the mean's)."""
+    import numpy as np
+
+    points = [p for p in cell["checkpoints"] if metric in p["metrics"]]
+    if not points:
+        return None
+    points = [p for p in points if p["seeds"] == max(q["seeds"] for q in points)]
+    return ([p["iteration"] for p in points], np.array([p["metrics"][metric]["mean"] for p in points]),
+            np.array([p["metrics"][metric]["std"] for p in points]))
+
+
 CURVE_TAGS = (("env reward per step", "reward/env_step_mean"), ("preference reward per step", "reward/pref_step_mean"))
 
 
@@ -206,12 +219,10 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
                 steps = sorted(set.intersection(*(set(s) for s in series)))
                 values = np.array([[s[i] for i in steps] for s in series])
             else:
-                points = [p for p in c["checkpoints"] if title in p["metrics"]]
-                if not points:
+                curve = metric_curve(c, title)
+                if curve is None:
                     continue
-                steps = [p["iteration"] for p in points]
-                mean = np.array([p["metrics"][title]["mean"] for p in points])
-                std = np.array([p["metrics"][title]["std"] for p in points])
+                steps, mean, std = curve
                 values = np.stack([mean - std, mean, mean + std])
             if len(steps) == 0:
                 continue
