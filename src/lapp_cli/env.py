@@ -112,6 +112,7 @@ class TaskEnv:
         self.listeners: list[StepListener] = []
         self.episode_length = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._first_cut: Tensor | None = None  # per env, the step its current episode ends at (stagger_episodes)
+        self._stagger_steps = 0  # steps until every staggered first episode has ended
         self.nan_resets = 0
         self.physics_seconds = 0.0  # wall time inside backend.step (for the time shares lapp train reports)
         self.backend.reset()
@@ -156,6 +157,7 @@ class TaskEnv:
         generator = torch.Generator().manual_seed(seed)
         cut = torch.randint(1, self.max_episode_length + 1, (self.num_envs,), generator=generator)
         self._first_cut = cut.to(self.device)
+        self._stagger_steps = self.max_episode_length
 
     def step(self, actions: Tensor) -> EnvStep:
         start = time.perf_counter()
@@ -185,6 +187,10 @@ class TaskEnv:
             self.backend.reset(ids)
             for listener in self.listeners:
                 listener.on_reset(ids)
+        if self._first_cut is not None:
+            self._stagger_steps -= 1
+            if self._stagger_steps == 0:  # no cut is later than the time limit: the check is over
+                self._first_cut = None
         if nan:
             log["/sim/nan_resets"] = float(nan)
         self._obs = self.obs_builder(self.state, noise=self.obs_noise)
