@@ -178,7 +178,8 @@ def metric_curve(cell: dict[str, Any], metric: str) -> tuple[list[int], Any, Any
     points = [p for p in cell["checkpoints"] if metric in p["metrics"]]
     if not points:
         return None
-    points = [p for p in points if p["seeds"] == max(q["seeds"] for q in points)]
+    every_seed = max(p["seeds"] for p in points)
+    points = [p for p in points if p["seeds"] == every_seed]
     return ([p["iteration"] for p in points], np.array([p["metrics"][metric]["mean"] for p in points]),
             np.array([p["metrics"][metric]["std"] for p in points]))
 

@@ -89,25 +89,22 @@ class SweepDir:
         self.path.mkdir(parents=True, exist_ok=True)
         out = []
         for trial in trials:
-            if (self.trial_dir(trial.id) / "trial.json").is_file():
-                old = self.load(trial.id)
+            path = self.trial_dir(trial.id) / "trial.json"
+            old = self.load(trial.id) if path.is_file() else None
+            if old is not None:
                 if (old.task, old.setting, old.seed, old.overrides) != (trial.task, trial.setting, trial.seed,
                                                                         trial.overrides):
-                    raise SpecError(self.trial_dir(trial.id) / "trial.json", None,
-                                    f"trial {trial.id} ran with other settings ({old.overrides}); use another "
-                                    "sweep name or folder for the changed sweep")
+                    raise SpecError(path, None, f"trial {trial.id} ran with other settings ({old.overrides}); use "
+                                    "another sweep name or folder for the changed sweep")
                 if None not in (old.spec_digest, trial.spec_digest) and old.spec_digest != trial.spec_digest:
-                    if old.run is None and old.state == "pending":  # never trained: it trains the new spec
-                        self.save(trial)
-                        out.append(trial)
-                        continue
-                    raise SpecError(self.trial_dir(trial.id) / "trial.json", None,
-                                    f"trial {trial.id} trained on another version of task {trial.task!r} (its "
-                                    "resolved spec changed since): use another --dir for the changed task")
-                out.append(old)
-            else:
+                    if old.run is not None or old.state != "pending":
+                        raise SpecError(path, None, f"trial {trial.id} trained on another version of task "
+                                        f"{trial.task!r} (its resolved spec changed since): use another --dir for "
+                                        "the changed task")
+                    old = None  # never trained: it trains the new spec
+            if old is None:
                 self.save(trial)
-                out.append(trial)
+            out.append(trial if old is None else old)
         known = self.trial_ids() if self.is_sweep() else []
         ids = known + [t.id for t in trials if t.id not in known]
         atomic_write_text(self.path / "sweep.toml", sweep_text)
