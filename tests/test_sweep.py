@@ -346,6 +346,14 @@ def test_a_cell_two_folders_share_gets_one_row_per_folder_named_by_its_folder(tm
     assert [c["setting"] for c in load_summary([after.path])["cells"]] == ["fast", "slow"]
 
 
+def test_a_metric_curve_bands_the_seed_range_never_past_what_a_seed_measured(tmp_path: Path) -> None:
+    fast = load_summary([_synthetic_sweep(tmp_path).path])["cells"][0]
+    steps, mean, band = metric_curve(fast, "velocity_error")
+    assert steps == [10, 20, 30]
+    assert band.tolist() == [[0.5, 0.08, 0.05], [0.5, 0.3, 0.2]]  # mean - std at 30 would be 0.035
+    assert mean[0] == pytest.approx(0.5)
+
+
 def test_a_curve_leaves_out_a_checkpoint_only_some_seeds_were_evaluated_at(tmp_path: Path) -> None:
     sweep = _synthetic_sweep(tmp_path)
     stopped = sweep.load_eval("plane-fast-s0")  # seed 0 was stopped at 13 and that checkpoint evaluated

@@ -63,7 +63,7 @@ def _value(row: dict[str, Any], metric: str) -> float | None:
 
 def _mean_std(values: list[float]) -> dict[str, float]:
     return {"mean": statistics.fmean(values), "std": statistics.stdev(values) if len(values) > 1 else 0.0,
-            "n": len(values)}
+            "min": min(values), "max": max(values), "n": len(values)}
 
 
 def first_meeting(rows: list[dict[str, Any]], criterion: dict[str, Bound]) -> dict[str, Any] | None:
@@ -171,8 +171,10 @@ def markdown(summary: dict[str, Any]) -> str:
 
 
 def metric_curve(cell: dict[str, Any], metric: str) -> tuple[list[int], Any, Any] | None:
-    """(iterations, mean, std) of a cell's metric where every seed that has it was evaluated: as the reward
-    curves, on the iterations all seeds logged (a trial stopped at 253 is one seed's point, not the mean's)."""
+    """(iterations, mean, [lowest, highest seed]) of a cell's metric where every seed that has it was
+    evaluated: as the reward curves, on the iterations all seeds logged (a trial stopped at 253 is one seed's
+    point, not the mean's). The band is the seed range, as the rewards': mean ± std would draw a fall rate
+    below 0."""
     import numpy as np
 
     points = [p for p in cell["checkpoints"] if metric in p["metrics"]]
@@ -180,8 +182,9 @@ def metric_curve(cell: dict[str, Any], metric: str) -> tuple[list[int], Any, Any
         return None
     every_seed = max(p["seeds"] for p in points)
     points = [p for p in points if p["seeds"] == every_seed]
-    return ([p["iteration"] for p in points], np.array([p["metrics"][metric]["mean"] for p in points]),
-            np.array([p["metrics"][metric]["std"] for p in points]))
+    stats = [p["metrics"][metric] for p in points]
+    return ([p["iteration"] for p in points], np.array([s["mean"] for s in stats]),
+            np.array([[s["min"] for s in stats], [s["max"] for s in stats]]))
 
 
 CURVE_TAGS = (("env reward per step", "reward/env_step_mean"), ("preference reward per step", "reward/pref_step_mean"))
@@ -223,17 +226,18 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
                 curve = metric_curve(c, title)
                 if curve is None:
                     continue
-                steps, mean, std = curve
-                values = np.stack([mean - std, mean, mean + std])
+                steps, mean, band = curve
             if len(steps) == 0:
                 continue
-            ax.plot(steps, values.mean(axis=0) if tag else values[1], label=label, color=colour)
-            ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=colour, alpha=0.2)
+            if tag:
+                mean, band = values.mean(axis=0), np.stack([values.min(axis=0), values.max(axis=0)])
+            ax.plot(steps, mean, label=label, color=colour)
+            ax.fill_between(steps, band[0], band[1], color=colour, alpha=0.2)
         if ax.lines:
             ax.legend(fontsize=8)
     for ax in axes[len(panels):]:
         ax.set_visible(False)
-    fig.suptitle(f"sweep {summary['sweep']}: mean over seeds, band = " + "seed range (rewards), ± std (metrics)")
+    fig.suptitle(f"sweep {summary['sweep']}: mean over seeds, band = lowest to highest seed")
     fig.savefig(path)
     return path
 
