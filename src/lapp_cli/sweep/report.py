@@ -222,6 +222,7 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
                     continue
                 steps = sorted(set.intersection(*(set(s) for s in series)))
                 values = np.array([[s[i] for i in steps] for s in series])
+                mean, band = values.mean(axis=0), np.stack([values.min(axis=0), values.max(axis=0)])
             else:
                 curve = metric_curve(c, title)
                 if curve is None:
@@ -229,8 +230,6 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
                 steps, mean, band = curve
             if len(steps) == 0:
                 continue
-            if tag:
-                mean, band = values.mean(axis=0), np.stack([values.min(axis=0), values.max(axis=0)])
             ax.plot(steps, mean, label=label, color=colour)
             ax.fill_between(steps, band[0], band[1], color=colour, alpha=0.2)
         if ax.lines:
