@@ -6,6 +6,10 @@ how many there are, their mean r_p per step and their mean criteria:
 
     python experiments/predictor_groups.py RUN/checkpoints/000450 \
         --where 'backflip_rotation>90' --where 'flip_overturn>90' --where 'flip_landed>0.1'
+
+``--fit cadence,velocity_error`` adds a least-squares fit of the per-step r_p on those criteria together: what
+one unit of each is worth per step with the others held fixed (name the ones that vary: a criterion that is
+nearly constant over the dataset, such as upright late in a run, gets a meaningless slope).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", type=Path, help="a run's checkpoints/NNNNNN folder")
     parser.add_argument("--where", action="append", default=[], help="CRITERION>VALUE (or <, >=, <=)")
+    parser.add_argument("--fit", default="", help="CRITERION,CRITERION: fit r_p per step on these together")
     args = parser.parse_args()
     try:  # run folders are shared: a missing or corrupt file is one line, not a traceback
         spec = load_task(args.checkpoint.parent.parent / "spec.toml", from_run=True)
@@ -50,12 +55,27 @@ def main() -> None:
         if match is None or match[1] not in criteria:
             parser.error(f"--where {where!r}: expected CRITERION>VALUE with one of {', '.join(criteria)}")
         groups[where] = COMPARE[match[2]](criteria[match[1]], float(match[3]))
+    fit = [name for name in args.fit.split(",") if name]
+    unknown = [name for name in fit if name not in criteria]
+    if unknown:
+        parser.error(f"--fit {unknown[0]!r}: expected criteria among {', '.join(criteria)}")
     print(f"{len(reward)} segments of {pairs.segment_length} steps from {args.checkpoint}")
     print(" | ".join(["group", "n", "r_p per step", *criteria]))
     for label, member in groups.items():
         cells = [f"{criteria[name][member].mean():.2f}" if member.any() else "-" for name in criteria]
         mean_reward = f"{reward[member].mean():+.3f}" if member.any() else "-"
         print(" | ".join([label, str(int(member.sum())), mean_reward, *cells]))
+    if fit:
+        slopes = per_unit(reward, {name: criteria[name] for name in fit})
+        print(f"r_p per step per unit, least squares over all segments (r_p std {reward.std():.3f}): "
+              + ", ".join(f"{name} {c:+.4f}" for name, c in slopes.items()))
+
+
+def per_unit(reward: np.ndarray, criteria: dict[str, np.ndarray]) -> dict[str, float]:
+    """Least-squares slopes of ``reward`` on the criteria together, with an intercept."""
+    design = np.column_stack([np.ones(len(reward)), *criteria.values()])
+    coef = np.linalg.lstsq(design, reward, rcond=None)[0]
+    return {name: float(c) for name, c in zip(criteria, coef[1:], strict=True)}
 
 
 if __name__ == "__main__":
