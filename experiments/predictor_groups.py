@@ -7,9 +7,10 @@ how many there are, their mean r_p per step and their mean criteria:
     python experiments/predictor_groups.py RUN/checkpoints/000450 \
         --where 'backflip_rotation>90' --where 'flip_overturn>90' --where 'flip_landed>0.1'
 
-``--fit cadence,velocity_error`` adds a least-squares fit of the per-step r_p on those criteria together: what
-one unit of each is worth per step with the others held fixed (name the ones that vary: a criterion that is
-nearly constant over the dataset, such as upright late in a run, gets a meaningless slope).
+``--metric forward_velocity`` adds a library metric as a column to group and fit by.
+``--fit cadence,velocity_error,forward_velocity`` adds a least-squares fit of the per-step r_p on those
+columns together: what one unit of each is worth per step with the others held fixed (name the ones that
+vary: a criterion nearly constant over the dataset, such as upright late in a run, gets a meaningless slope).
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path, help="a run's checkpoints/NNNNNN folder")
     parser.add_argument("--where", action="append", default=[], help="CRITERION>VALUE (or <, >=, <=)")
     parser.add_argument("--fit", default="", help="CRITERION,CRITERION: fit r_p per step on these together")
+    parser.add_argument("--metric", action="append", default=[],
+                        help="a library metric as one more column, for --where and --fit (e.g. forward_velocity)")
     args = parser.parse_args()
     try:  # run folders are shared: a missing or corrupt file is one line, not a traceback
         spec = load_task(args.checkpoint.parent.parent / "spec.toml", from_run=True)
@@ -46,6 +49,11 @@ def main() -> None:
     segments = {name: v.reshape(-1, *v.shape[2:]) for name, v in pairs.segments.items()}  # both halves
     dt = float(pairs.meta.get("dt", spec.sim.policy_dt))
     criteria = {c.name: compute(c.metric, segments, dt, c.params) for c in spec.teacher.criteria}  # ungated
+    for name in args.metric:
+        try:
+            criteria[name] = compute(name, segments, dt)
+        except KeyError as exc:  # an unknown metric, or one the segments lack the state for
+            parser.error(f"--metric {name!r}: {exc.args[0]}")
     with torch.no_grad():
         reward = predictor.segment_rewards(predictor.features(segments)).numpy().mean(axis=1)
 

@@ -40,16 +40,19 @@ def test_groups_and_fit_of_a_trained_checkpoint_and_one_line_for_an_unknown_crit
                            capture_output=True, text=True, timeout=600)
     assert train.returncode == 0, train.stderr[-2000:]
     checkpoint = sorted(tmp_path.glob("*/*/checkpoints/*"))[-1]
-    out = subprocess.run([sys.executable, str(SCRIPT), str(checkpoint), "--where", "velocity_error<0.5",
-                          "--fit", "velocity_error,height_error"], capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, str(SCRIPT), str(checkpoint), "--metric", "forward_velocity",
+                          "--where", "forward_velocity>0.1", "--fit", "velocity_error,forward_velocity"],
+                         capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()
-    assert lines[1].startswith("group | n | r_p per step | upright")
+    assert lines[1].startswith("group | n | r_p per step | upright") and lines[1].endswith(" | forward_velocity")
     total = int(lines[2].split(" | ")[1])
     assert lines[2].startswith("all | ") and total == 2 * 28  # both halves of the 28 kept pairs
     assert 0 <= int(lines[3].split(" | ")[1]) <= total
-    assert "velocity_error " in lines[-1] and "height_error " in lines[-1] and lines[-1].startswith("r_p per step")
-    bad = subprocess.run([sys.executable, str(SCRIPT), str(checkpoint), "--fit", "cadenze"],
-                         capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and "--fit 'cadenze'" in bad.stderr and "Traceback" not in bad.stderr
-    assert bad.stdout == ""
+    assert lines[-1].startswith("r_p per step") and "velocity_error " in lines[-1] and "forward_velocity " in lines[-1]
+    for args, named in ((["--fit", "cadenze"], "--fit 'cadenze'"), (["--metric", "sync_eror"], "--metric 'sync_eror'"),
+                        (["--metric", "jump_height"], "base_height_max")):  # plane's segments lack its input
+        bad = subprocess.run([sys.executable, str(SCRIPT), str(checkpoint), *args],
+                             capture_output=True, text=True, timeout=300)
+        assert bad.returncode == 2 and named in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-500:]
+        assert bad.stdout == ""
