@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .conftest import LAPP, ROOT, SMALL
+from .conftest import ROOT
+from .test_eval import train
 
 SCRIPT = ROOT / "experiments" / "predictor_groups.py"
 
@@ -26,20 +27,17 @@ def test_per_unit_recovers_each_criterion_s_own_slope_with_the_others_held_fixed
     cadence = rng.uniform(1, 4, 500)
     speed_error = 0.5 * cadence + rng.normal(0, 0.1, 500)  # correlated with cadence, as in a real dataset
     reward = 0.02 * cadence - 0.08 * speed_error + 0.3
-    slopes = _script_module().per_unit(reward, {"cadence": cadence, "velocity_error": speed_error})
+    per_unit = _script_module().per_unit
+    slopes = per_unit(reward, {"cadence": cadence, "velocity_error": speed_error})
     assert list(slopes) == ["cadence", "velocity_error"]
     assert abs(slopes["cadence"] - 0.02) < 1e-9 and abs(slopes["velocity_error"] + 0.08) < 1e-9
     # alone, cadence would take the speed error's share too: 0.02 - 0.08 * 0.5
-    alone = _script_module().per_unit(reward, {"cadence": cadence})["cadence"]
+    alone = per_unit(reward, {"cadence": cadence})["cadence"]
     assert abs(alone - (0.02 - 0.04)) < 0.005
 
 
 def test_groups_and_fit_of_a_trained_checkpoint_and_one_line_for_an_unknown_criterion(tmp_path: Path) -> None:
-    train = subprocess.run([LAPP, "train", str(ROOT / "tasks" / "plane.toml"), "--run-dir", str(tmp_path),
-                            *(a for s in SMALL for a in ("--set", s)), "--iterations", "2"],
-                           capture_output=True, text=True, timeout=600)
-    assert train.returncode == 0, train.stderr[-2000:]
-    checkpoint = sorted(tmp_path.glob("*/*/checkpoints/*"))[-1]
+    checkpoint = train(tmp_path).latest_checkpoint()
     out = subprocess.run([sys.executable, str(SCRIPT), str(checkpoint), "--metric", "forward_velocity",
                           "--where", "forward_velocity>0.1", "--fit", "velocity_error,forward_velocity"],
                          capture_output=True, text=True, timeout=300)
