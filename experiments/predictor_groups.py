@@ -54,10 +54,7 @@ def main() -> None:
             criteria[name] = compute(name, segments, dt)
         except KeyError as exc:  # an unknown metric, or one the segments lack the state for
             parser.error(f"--metric {name!r}: {exc.args[0]}")
-    with torch.no_grad():
-        reward = predictor.segment_rewards(predictor.features(segments)).numpy().mean(axis=1)
-
-    groups = {"all": np.ones(len(reward), dtype=bool)}
+    groups = {"all": np.ones(len(segments[next(iter(segments))]), dtype=bool)}
     for where in args.where:
         match = re.fullmatch(r"(\w+)\s*(>=|<=|>|<)\s*(-?[\d.]+)", where)
         if match is None or match[1] not in criteria:
@@ -67,6 +64,8 @@ def main() -> None:
     unknown = [name for name in fit if name not in criteria]
     if unknown:
         parser.error(f"--fit {unknown[0]!r}: expected criteria among {', '.join(criteria)}")
+    with torch.no_grad():  # the predictor's pass last: a bad argument is refused before it
+        reward = predictor.segment_rewards(predictor.features(segments)).numpy().mean(axis=1)
     print(f"{len(reward)} segments of {pairs.segment_length} steps from {args.checkpoint}")
     print(" | ".join(["group", "n", "r_p per step", *criteria]))
     for label, member in groups.items():
