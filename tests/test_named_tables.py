@@ -42,7 +42,7 @@ ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("
                ("train", "init_critic"): False,
                ("sim", "contact"): models.ContactSpec().model_dump(mode="json"),
                ("preference", "queries"): models.QuerySpec().model_dump(mode="json"), ("sim", "warp_device"): "auto",
-               ("sim", "warp_graph"): True,
+               ("sim", "warp_graph"): True, ("preference", "reward_offset"): "fit",
                ("sim", "objects"): {}, ("sim", "parts"): {}}  # the scene of the manipulation tasks (issue 19)
 
 

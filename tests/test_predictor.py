@@ -125,3 +125,35 @@ def test_dropped_and_tied_labels() -> None:
     bad[20] = 0.7
     with pytest.raises(ValueError, match="0, 0.5 or 1"):
         fit_ensemble(LAYOUT.assemble(pairs.segments), bad, spec)
+
+
+def test_reward_offset_moves_r_p_by_a_constant_the_preferences_do_not_see(tmp_path) -> None:
+    from lapp_cli.predictor import PreferenceReward
+
+    pairs = labelled_pairs(80, kind="touchdowns", seed=3)
+    data = torch.as_tensor(LAYOUT.assemble(pairs.segments)).flatten(0, 1)  # every labelled segment
+    feats = torch.as_tensor(held_out("touchdowns", n=20)[0])
+    fits = {rule: fit("touchdowns", small(seq_len=4, n_min=2, n_max=6, reward_offset=rule), n_pairs=80, seed=3,
+                     committee=True)
+            for rule in ("fit", "zero_mean", "zero_min")}
+    raw = fits["fit"][0]
+    assert raw.offset == 0.0
+    for rule in ("zero_mean", "zero_min"):
+        shifted = fits[rule][0]
+        on_data = shifted.segment_rewards(data)
+        if rule == "zero_mean":
+            assert abs(float(on_data.double().mean())) < 1e-5
+        else:
+            assert float(on_data.min()) == pytest.approx(0.0, abs=1e-6) and bool((on_data >= -1e-6).all())
+        assert shifted.offset != 0.0
+        assert shifted.committee is not None and shifted.committee.offset == shifted.offset
+        # the same members: every step moved by the one constant, so every return difference is kept
+        torch.testing.assert_close(shifted.segment_rewards(feats), raw.segment_rewards(feats) - shifted.offset)
+        assert fits[rule][1].val_accuracy == fits["fit"][1].val_accuracy
+        # the rollout's paths and a reloaded file apply it too
+        stream, loaded = shifted.stream(len(feats)), PreferenceReward.load(shifted.save(tmp_path / rule))
+        assert loaded.offset == shifted.offset
+        for t in range(feats.shape[1]):
+            expected = shifted.segment_rewards(feats)[:, t]
+            torch.testing.assert_close(stream.step(feats[:, t]), expected, rtol=1e-4, atol=1e-4)
+            torch.testing.assert_close(loaded(feats[:, max(0, t - 3):t + 1]), expected, rtol=1e-4, atol=1e-4)

@@ -16,6 +16,7 @@ import torch
 from lapp_cli.labels.cache import cache_key
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
+from lapp_cli.predictor import PreferenceReward
 from lapp_cli.spec import load_task
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
@@ -60,8 +61,9 @@ def test_full_loop_with_scripted_teacher(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("extra", [["preference.enabled=false"], ["preference.sampling=full_process"],
-                                   ["preference.predictor=mlp", "preference.mlp_hidden=[32, 32]"]],
-                         ids=["ppo_baseline", "full_process", "mlp"])
+                                   ["preference.predictor=mlp", "preference.mlp_hidden=[32, 32]"],
+                                   ["preference.reward_offset=zero_min"]],
+                         ids=["ppo_baseline", "full_process", "mlp", "r_p_zero_min"])
 def test_baseline_and_ablations_run(tmp_path: Path, extra: list[str]) -> None:
     trainer = make_trainer(tmp_path, "train.iterations=3", *extra)
     final = trainer.train()
@@ -73,6 +75,12 @@ def test_baseline_and_ablations_run(tmp_path: Path, extra: list[str]) -> None:
         assert trainer.totals.refits >= 1 and (final / "predictor").is_dir()
     if "preference.predictor=mlp" in extra:
         assert trainer.pref_listener.model.config.kind == "mlp"
+    if "preference.reward_offset=zero_min" in extra:  # the rollout's r_p is >= 0 on the states it was fit on
+        model = trainer.pref_listener.model
+        features = model.features(trainer.dataset.segments)  # (pairs, 2, T, dim)
+        on_data = model.segment_rewards(features.reshape(-1, *features.shape[2:]))
+        assert model.offset != 0.0 and float(on_data.min()) == pytest.approx(0.0, abs=1e-5)
+        assert PreferenceReward.load(final / "predictor").offset == model.offset
 
 
 class _ThreadsSeen:

@@ -207,11 +207,26 @@ def fit_ensemble(features: np.ndarray | Tensor, labels: np.ndarray | Tensor, spe
         reward.committee = PreferenceReward(cfg, every, mean.to(device), std.to(device), layout)
     with torch.no_grad():
         val_ret = reward.segment_rewards(x[va].reshape(-1, *x.shape[2:])).sum(-1).reshape(-1, 2).cpu()
+    reward.offset = offset_for(reward, x.reshape(-1, *x.shape[2:]), spec.reward_offset)
+    if reward.committee is not None:
+        reward.committee.offset = reward.offset
     report = FitReport(members, kept, len(tr), len(va), float(preference_accuracy(val_ret, y[va])),
                        time.perf_counter() - started, "batched" if size > 1 else "sequential",
                        spec.model_dump(mode="json"))
     reward.report = report
     return reward, report
+
+
+def offset_for(reward: PreferenceReward, segments: Tensor, rule: str, chunk: int = 256) -> float:
+    """The constant ``rule`` (``preference.reward_offset``) subtracts from r_p, read off the ensemble's step
+    rewards of the labelled segments (N, T, D), raw features."""
+    if rule == "fit":
+        return 0.0
+    raw = reward.offset
+    with torch.no_grad():
+        steps = torch.cat([reward.segment_rewards(segments[i:i + chunk]).flatten().cpu()
+                           for i in range(0, len(segments), chunk)]) + raw
+    return float(steps.double().mean() if rule == "zero_mean" else steps.min())
 
 
 def fit_pairs(pairs: PairSet, spec: PreferenceSpec, state: StateSpec, observation: ObservationSpec | None = None,

@@ -45,7 +45,8 @@ class PredictorFileError(SpecError, ValueError):
 
 class PreferenceReward:
     def __init__(self, config: NetConfig, params: Params, mean: Tensor, std: Tensor,
-                 layout: FeatureLayout | None = None, report: FitReport | None = None) -> None:
+                 layout: FeatureLayout | None = None, report: FitReport | None = None,
+                 offset: float = 0.0) -> None:
         self.config = config
         self.params = {k: v.detach() for k, v in params.items()}
         self.mean, self.std = mean.detach().float(), std.detach().float()
@@ -55,6 +56,9 @@ class PreferenceReward:
             raise ValueError(f"feature layout has {layout.dim} columns, the network takes {config.input_dim}")
         self.layout = layout
         self.report = report
+        # subtracted from every step reward: preferences fix r_p only up to a constant
+        # (preference.reward_offset chooses it)
+        self.offset = float(offset)
         # every member of the fit, the kept ones included, for the query rules (None: only the kept)
         self.committee: PreferenceReward | None = None
 
@@ -78,7 +82,8 @@ class PreferenceReward:
 
     def to(self, device: str | torch.device) -> PreferenceReward:
         moved = PreferenceReward(self.config, {k: v.to(device) for k, v in self.params.items()},
-                                 self.mean.to(device), self.std.to(device), self.layout, self.report)
+                                 self.mean.to(device), self.std.to(device), self.layout, self.report,
+                                 self.offset)
         moved.committee = None if self.committee is None else self.committee.to(device)
         return moved
 
@@ -109,13 +114,14 @@ class PreferenceReward:
             keep = torch.arange(x.shape[1], device=x.device)[None, :] >= x.shape[1] - valid_steps[:, None]
             x = torch.where(keep.unsqueeze(-1), x, torch.zeros((), device=x.device))
         xs = x.unsqueeze(0).expand(self.num_members, *x.shape)
-        return window_rewards(self.params, self.config, xs).mean(0)
+        return window_rewards(self.params, self.config, xs).mean(0) - self.offset
 
     @torch.no_grad()
     def member_segment_rewards(self, features: Tensor | np.ndarray) -> Tensor:
         """Per-member step rewards (C, B, T) of segments (B, T, dim), zero-padded at their start."""
         x = self.normalise(torch.as_tensor(features))
-        return step_rewards(self.params, self.config, x.unsqueeze(0).expand(self.num_members, *x.shape))
+        return step_rewards(self.params, self.config,
+                            x.unsqueeze(0).expand(self.num_members, *x.shape)) - self.offset
 
     def segment_rewards(self, features: Tensor | np.ndarray) -> Tensor:
         """Ensemble step rewards (B, T) of segments (B, T, dim) in one call each (for
@@ -131,6 +137,7 @@ class PreferenceReward:
         reads) and ``predictor.json`` (the same metadata, for people and tools)."""
         directory = Path(directory)
         meta = json.dumps({"format": FORMAT, "version": VERSION, "config": self.config.to_json(),
+                           "offset": self.offset,
                            "layout": None if self.layout is None else self.layout.to_json(),
                            "report": None if self.report is None else self.report.to_json()}, indent=1)
         payload: dict[str, Any] = {f"param.{k}": v.cpu().contiguous() for k, v in self.params.items()}
@@ -165,12 +172,16 @@ class PreferenceReward:
             layout = None if meta["layout"] is None else FeatureLayout.from_json(meta["layout"])
             report = None if meta["report"] is None else FitReport.from_json(meta["report"])
             config = NetConfig.from_json(meta["config"])
-            model = cls(config, params, payload["norm.mean"], payload["norm.std"], layout, report)
+            offset = meta.get("offset", 0.0)  # files written before the offset existed: 0
+            if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not np.isfinite(offset):
+                raise ValueError(f"offset must be a finite number, got {offset!r}")
+            model = cls(config, params, payload["norm.mean"], payload["norm.std"], layout, report, offset)
             every = {k[10:]: v for k, v in payload.items() if isinstance(k, str) and k.startswith("committee.")}
             if every:
                 if set(every) != set(params) or not all(isinstance(v, Tensor) for v in every.values()):
                     raise ValueError("committee parameters do not match the network's")
-                model.committee = cls(config, every, payload["norm.mean"], payload["norm.std"], layout)
+                model.committee = cls(config, every, payload["norm.mean"], payload["norm.std"], layout,
+                                      offset=offset)
             return model
         except PredictorFileError:
             raise
@@ -196,7 +207,7 @@ class RewardStream:
         if features.shape != (self.num_envs, self.reward.input_dim):
             raise ValueError(f"expected features ({self.num_envs}, {self.reward.input_dim}), "
                              f"got {tuple(features.shape)}")
-        return self._tokens.step(self.reward.normalise(features)).mean(0)
+        return self._tokens.step(self.reward.normalise(features)).mean(0) - self.reward.offset
 
     @torch.no_grad()
     def reset(self, ids: Tensor | None = None) -> None:

@@ -506,6 +506,11 @@ class PreferenceSpec(Strict):
     background: bool = Field(True, description="label and refit in a background thread while PPO goes on")
     queries: QuerySpec = Field(default_factory=QuerySpec, description="active pair selection and the query "
                                "schedule")
+    reward_offset: Literal["fit", "zero_mean", "zero_min"] = Field(
+        "fit", description="the constant of r_p, which preferences leave free (a segment pair's labels only "
+        "see return differences): 'fit' = as the fit left it; 'zero_mean' = shifted to mean 0 over the "
+        "labelled steps; 'zero_min' = shifted so the lowest labelled step gets 0 (r_p >= 0 on the data: "
+        "staying alive never costs preference reward)")
 
     @model_validator(mode="after")
     def _consistent(self) -> PreferenceSpec:

@@ -73,6 +73,8 @@ class RunLogger:
             w.add_scalar("predictor/train_loss", info["train_loss"], it)
             w.add_scalar("predictor/val_loss", info["val_loss"], it)
             w.add_scalar("predictor/fit_seconds", info["fit_seconds"], it)
+        if "reward_offset" in info:  # preference.reward_offset's constant (0 with 'fit')
+            w.add_scalar("predictor/reward_offset", info["reward_offset"], it)
         for k in range(4):
             w.add_scalar(f"labels/label_{k}", info["labels"][k], it)
         for name in LABEL_COUNTERS:

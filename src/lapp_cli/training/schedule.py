@@ -341,7 +341,9 @@ class PreferenceSchedule:
                 self._end_query_round(result.report.val_accuracy)
         self.last_batch = batch
         outcome = (f"no usable label: the predictor is kept (failed round {totals.failed_in_a_row} in a row)"
-                   if failed else f"predictor val acc {result.report.val_accuracy:.3f}")
+                   if failed else f"predictor val acc {result.report.val_accuracy:.3f}"
+                   + ("" if self.spec.preference.reward_offset == "fit" else
+                      f", r_p shifted by {-result.model.offset:+.4f} ({self.spec.preference.reward_offset})"))
         self.log(f"labels at iteration {result.iteration}: {counts.pairs} pairs, {result.usable} usable, "
                  f"{counts.dropped} dropped (0/1/2/3 = {counts.final}, ties {counts.ties}); "
                  f"{counts.request_errors} failed requests, {counts.failed_prompts} failed prompts, "
@@ -379,6 +381,8 @@ class PreferenceSchedule:
             kept = [report.members[i] for i in report.kept]
             info.update(val_accuracy=report.val_accuracy, train_loss=float(np.mean([m.train_loss for m in kept])),
                         val_loss=float(np.mean([m.val_loss for m in kept])))
+        if result.model is not None:
+            info["reward_offset"] = result.model.offset
         return info
 
     # ------------------------------------------------------------------ checkpoints
