@@ -6,6 +6,7 @@ import io
 import itertools
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -107,6 +108,24 @@ def test_eval_is_deterministic_and_prints_a_table(lapp_run: RunDir) -> None:
     assert "checkpoint 1" in text and "command 0.5 m/s" in text
     for label in ("contact_fraction_FL", "touchdown_rate_RL", "foot_slip_RR", "foot_slip"):
         assert label in text
+
+
+def test_episode_ends_script_lists_the_episodes_eval_scores(lapp_run: RunDir) -> None:
+    console, buf = recorded()
+    run_eval(lapp_run.path, "fall_rate", console, episodes=4, json_out=True)
+    metrics = json.loads(buf.getvalue())["metrics"]
+    script = [sys.executable, str(ROOT / "experiments" / "episode_ends.py"), str(lapp_run.path), "--episodes", "4"]
+    out = subprocess.run(script, capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line.split(" | ") for line in out.stdout.splitlines()[1:-1]]
+    assert len(rows) == 4
+    assert [float(r[1]) for r in rows] == pytest.approx(metrics["episode_length"]["values"], abs=0.006)
+    falls = sum(r[5] == "fell" for r in rows)
+    assert falls == round(metrics["fall_rate"]["mean"] * 4)
+    assert out.stdout.splitlines()[-1].startswith(f"fell in {falls} of 4; dx ")
+    assert all(r[4] == "+0.00 / +0.00 / +0.00" for r in rows)  # the plane's ground is flat at 0
+    bad = subprocess.run([*script, "--checkpoint", "7"], capture_output=True, text=True, timeout=180)
+    assert bad.returncode == 2 and "no checkpoint 7" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_eval_state_is_the_run_policy_at_a_fixed_command(lapp_run: RunDir) -> None:
