@@ -15,12 +15,13 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lapp_cli.spec import load_task
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.sweep.commands import check_trials
-from lapp_cli.sweep.report import load_summary, markdown, metric_curve
+from lapp_cli.sweep.report import load_summary, markdown, metric_curve, reward_curve
 from lapp_cli.sweep.runner import checkpoint_points, cost_share, schedule
 from lapp_cli.sweep.spec import load_sweep
 from lapp_cli.sweep.trials import SweepDir, Trial, expand
@@ -548,3 +549,15 @@ def test_only_refuses_a_name_that_is_both_a_task_and_a_setting(tmp_path: Path) -
     assert [t.id for t in select(trials, "bounding,ppo")] == [f"bounding-ppo-s{k}" for k in range(3)]
     with pytest.raises(SpecError, match="both a setting and a task"):
         select(trials, "plane")
+
+
+def test_a_reward_curve_counts_the_seeds_whose_events_are_left(tmp_path: Path) -> None:
+    fast = load_summary([_synthetic_sweep(tmp_path).path])["cells"][0]
+    logged = {"a": (np.array([1, 2, 3]), np.array([0.0, 1.0, 2.0])), "b": (np.array([2, 3]), np.array([3.0, 4.0]))}
+    runs = dict(zip([s["id"] for s in fast["seeds"]], ["a", "b", None], strict=True))
+    for seed in fast["seeds"]:
+        seed["run"] = runs[seed["id"]]
+    steps, mean, band, seeds = reward_curve(fast, "env", lambda run: {"env": logged[run]} if run else {})
+    assert (steps, seeds) == ([2, 3], 2)  # seed 2's run folder is gone: the curve is two seeds', and says so
+    assert mean.tolist() == [2.0, 3.0] and band.tolist() == [[1.0, 2.0], [3.0, 4.0]]
+    assert reward_curve(fast, "missing", lambda run: {}) is None

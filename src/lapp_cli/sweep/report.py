@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -190,9 +190,23 @@ def metric_curve(cell: dict[str, Any], metric: str) -> tuple[list[int], Any, Any
 CURVE_TAGS = (("env reward per step", "reward/env_step_mean"), ("preference reward per step", "reward/pref_step_mean"))
 
 
+def reward_curve(cell: dict[str, Any], tag: str,
+                 scalars_of: Callable[[str | None], dict]) -> tuple[list[int], Any, Any, int] | None:
+    """A logged scalar over the iterations every seed with events logged: mean, min-to-max band, and how
+    many seeds that is."""
+    import numpy as np
+
+    series = [dict(zip(sc[tag][0].tolist(), sc[tag][1].tolist(), strict=True))
+              for s in cell["seeds"] if tag in (sc := scalars_of(s["run"]))]
+    if not series:
+        return None
+    steps = sorted(set.intersection(*(set(s) for s in series)))
+    values = np.array([[s[i] for i in steps] for s in series]).reshape(len(series), len(steps))
+    return steps, values.mean(axis=0), np.stack([values.min(axis=0), values.max(axis=0)]), len(series)
+
+
 def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
     """One panel per quantity, a line per cell (mean over seeds) in a band (min to max over seeds)."""
-    import numpy as np
 
     from lapp_cli.evaluation.plots import _figure, read_scalars
 
@@ -215,14 +229,13 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
         ax.grid(alpha=0.3)
         for k, c in enumerate(summary["cells"]):
             label, colour = f"{c['task']} / {c['setting']}", f"C{k % 10}"  # one colour per cell in every panel
-            if tag:  # from each seed's TensorBoard events, on the iterations every seed logged
-                series = [dict(zip(sc[tag][0].tolist(), sc[tag][1].tolist(), strict=True))
-                          for s in c["seeds"] if tag in (sc := scalars_of(s["run"]))]
-                if not series:
+            if tag:
+                curve = reward_curve(c, tag, scalars_of)
+                if curve is None:
                     continue
-                steps = sorted(set.intersection(*(set(s) for s in series)))
-                values = np.array([[s[i] for i in steps] for s in series])
-                mean, band = values.mean(axis=0), np.stack([values.min(axis=0), values.max(axis=0)])
+                steps, mean, band, logged = curve
+                if logged < len(c["seeds"]):  # the others' run folders are gone (a kept sweep has none)
+                    label += f" ({logged} of {len(c['seeds'])} seeds)"
             else:
                 curve = metric_curve(c, title)
                 if curve is None:
