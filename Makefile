@@ -34,6 +34,12 @@ TRAIN_SETS = --set train.save_interval=25  # a checkpoint to evaluate every 25 i
 train: setup
 	$(VENV)/bin/lapp train tasks/plane.toml $(TRAIN_SETS) $(TRAIN_ARGS)
 
+# Fill the `<!-- lapp report ARGS -->` tables of README.md and docs/ from the kept results/ folders
+# (lapp_cli/sweep/docs_tables.py; tests/test_docs_tables.py fails while one is stale).
+.PHONY: docs
+docs: setup
+	$(PY) -m lapp_cli.sweep.docs_tables README.md $$(find docs -name '*.md' | sort)
+
 lint: setup
 	$(VENV)/bin/ruff check src backends tests benchmarks
 

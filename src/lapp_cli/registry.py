@@ -32,6 +32,7 @@ class Entry:
     doc: str
     extra: dict[str, Any] = field(default_factory=dict)
     source: str = "lapp"  # "lapp (module)" for a built-in, else the plug-in that defined it
+    unit: str = ""  # of the value (a metric's: what tables' headers and plots' axes say); "" = none declared
 
     def resolve_params(self, given: dict[str, Any]) -> dict[str, Any]:
         """Defaults overlaid with ``given``; raises ``ValueError`` naming an unknown parameter."""
@@ -50,7 +51,7 @@ class Registry:
         self._entries: dict[str, Entry] = {}
         self._plugins_loaded = True
 
-    def register(self, name: str | None = None, *, requires: tuple[str, ...] = (), **params: Any
+    def register(self, name: str | None = None, *, requires: tuple[str, ...] = (), unit: str = "", **params: Any
                  ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
         def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
             key = name or fn.__name__
@@ -58,7 +59,7 @@ class Registry:
                 raise DuplicateName(f"{self.kind} {key!r} is already defined by {self._entries[key].source}")
             doc = " ".join((fn.__doc__ or "").split())
             source = _loading[-1] if _loading else f"lapp ({fn.__module__})"
-            self._entries[key] = Entry(key, fn, dict(params), tuple(requires), doc, source=source)
+            self._entries[key] = Entry(key, fn, dict(params), tuple(requires), doc, source=source, unit=unit)
             return fn
 
         return wrap

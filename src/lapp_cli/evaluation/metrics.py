@@ -60,25 +60,38 @@ def metric_value(metric: str, episode: dict[str, np.ndarray], dt: float, params:
 class Row:
     label: str  # key in the table and the JSON
     metric: str  # registry metric
-    unit: str
     params: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def unit(self) -> str:
+        """The registry metric's (one home for units: next to the metric's definition)."""
+        return METRICS.get(self.metric).unit if self.metric in METRICS else ""
 
 
 GROUPS: dict[str, tuple[Row, ...]] = {
-    "sync_error": (Row("sync_error", "sync_error", "1"),),
-    "cadence": (Row("cadence", "cadence", "1/s"),),
-    "backflip_rotation": (Row("backflip_rotation", "backflip_rotation", "deg"),),
-    "velocity_tracking": (Row("velocity_error", "velocity_error", "m/s"),
-                          Row("forward_velocity", "forward_velocity", "m/s")),
+    "sync_error": (Row("sync_error", "sync_error"),),
+    "cadence": (Row("cadence", "cadence"),),
+    "backflip_rotation": (Row("backflip_rotation", "backflip_rotation"),),
+    "velocity_tracking": (Row("velocity_error", "velocity_error"), Row("forward_velocity", "forward_velocity")),
     "gait": (
-        *(Row(f"contact_fraction_{f}", "contact_fraction", "1", {"foot": f}) for f in FEET),
-        *(Row(f"touchdown_rate_{f}", "touchdown_rate", "1/s", {"foot": f}) for f in FEET),
-        *(Row(f"foot_slip_{f}", "foot_slip", "m/s", {"foot": f}) for f in FEET),
-        Row("foot_slip", "foot_slip", "m/s", {"foot": "mean"}),
+        *(Row(f"contact_fraction_{f}", "contact_fraction", {"foot": f}) for f in FEET),
+        *(Row(f"touchdown_rate_{f}", "touchdown_rate", {"foot": f}) for f in FEET),
+        *(Row(f"foot_slip_{f}", "foot_slip", {"foot": f}) for f in FEET),
+        Row("foot_slip", "foot_slip", {"foot": "mean"}),
     ),
 }
 FLAGS = ("success_rate", "fall_rate")  # per-episode flags rather than registry metrics
 NAMES = (*GROUPS, *FLAGS)
+# the units of what the flags write (fall_rate also writes the episodes' length)
+FLAG_UNITS = {"success_rate": "fraction of episodes", "fall_rate": "fraction of episodes", "episode_length": "s"}
+
+
+def unit_of(label: str) -> str:
+    """The unit of an evaluated row (a key of ``lapp eval``'s metrics): "" when none is declared."""
+    if label in FLAG_UNITS:
+        return FLAG_UNITS[label]
+    row = next((r for group in GROUPS.values() for r in group if r.label == label), None)
+    return row.unit if row is not None else Row(label, label).unit
 
 
 @dataclass(frozen=True)
@@ -133,7 +146,7 @@ def success_rule(spec: TaskSpec) -> SuccessRule | None:
 
 def rows(name: str) -> tuple[Row, ...]:
     """The table rows of eval metric ``name``: a named group, or one row of a registry metric (plug-ins too)."""
-    return GROUPS.get(name) or (Row(name, name, ""),)
+    return GROUPS.get(name) or (Row(name, name),)
 
 
 def cannot_compute(name: str, spec: TaskSpec) -> str | None:
@@ -227,15 +240,15 @@ def summarize(names: Sequence[str], episodes: Episodes, spec: TaskSpec) -> dict[
     dt = episodes.dt
     for name in names:
         if name == "fall_rate":
-            out["fall_rate"] = stats(episodes.terminated.astype(np.float64), "per episode", name)
-            out["episode_length"] = stats(episodes.lengths_s, "s", name)
+            out["fall_rate"] = stats(episodes.terminated.astype(np.float64), FLAG_UNITS["fall_rate"], name)
+            out["episode_length"] = stats(episodes.lengths_s, FLAG_UNITS["episode_length"], name)
         elif name == "success_rate":
             rule = success_rule(spec)
             if rule is None:
                 raise SpecError(None, "--metric", str(cannot_compute(name, spec)))
             flags = [rule.succeeded(ep, dt, bool(t)) for ep, t in zip(episodes.data, episodes.terminated,
                                                                        strict=True)]
-            out["success_rate"] = stats(np.array(flags, dtype=np.float64), "1", name)
+            out["success_rate"] = stats(np.array(flags, dtype=np.float64), FLAG_UNITS["success_rate"], name)
         else:
             for row in rows(name):
                 values = [metric_value(row.metric, ep, dt, row.params) for ep in episodes.data]

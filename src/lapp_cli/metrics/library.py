@@ -51,47 +51,47 @@ def _touchdowns(seg: Segment) -> np.ndarray:
 # --- gait -----------------------------------------------------------------------------------------
 
 
-@METRICS.register(requires=("feet_contacts",))
+@METRICS.register(requires=("feet_contacts",), unit="0–2")
 def sync_error(seg: Segment, dt: float) -> np.ndarray:
     """Bounding sync error (1/T) sum_t |FL-FR| + |RL-RR| on binary contacts; 0 = perfect bound."""
     c = _contacts(seg)
     return (np.abs(c[..., FL] - c[..., FR]) + np.abs(c[..., RL] - c[..., RR])).mean(axis=1)
 
 
-@METRICS.register(requires=("feet_contacts",))
+@METRICS.register(requires=("feet_contacts",), unit="0–2")
 def trot_sync_error(seg: Segment, dt: float) -> np.ndarray:
     """Trot sync error (1/T) sum_t |FL-RR| + |FR-RL| on binary contacts; 0 = perfect trot."""
     c = _contacts(seg)
     return (np.abs(c[..., FL] - c[..., RR]) + np.abs(c[..., FR] - c[..., RL])).mean(axis=1)
 
 
-@METRICS.register(requires=("feet_contacts",))
+@METRICS.register(requires=("feet_contacts",), unit="0–2")
 def pronk_sync_error(seg: Segment, dt: float) -> np.ndarray:
     """Pronk sync error: mean over steps of how many feet must change for all four to agree (0..2)."""
     down = _contacts(seg).sum(axis=-1)
     return np.minimum(down, 4.0 - down).mean(axis=1)
 
 
-@METRICS.register(requires=("feet_contacts",))
+@METRICS.register(requires=("feet_contacts",), unit="1/s")
 def cadence(seg: Segment, dt: float) -> np.ndarray:
     """Touch-downs (on two-step filtered contact, as ``feet_touchdown``) per foot per second, averaged over
     the four feet."""
     return _touchdowns(seg).mean(axis=1) / (seg["feet_contacts"].shape[1] * dt)
 
 
-@METRICS.register(requires=("feet_contacts",), foot="mean")
+@METRICS.register(requires=("feet_contacts",), unit="1/s", foot="mean")
 def touchdown_rate(seg: Segment, dt: float, foot: str) -> np.ndarray:
     """Touch-downs per second of one foot (FL/FR/RL/RR); foot='mean' averages the feet (= cadence)."""
     return _select_foot(_touchdowns(seg), foot) / (seg["feet_contacts"].shape[1] * dt)
 
 
-@METRICS.register(requires=("feet_contacts",), foot="mean")
+@METRICS.register(requires=("feet_contacts",), unit="fraction of steps", foot="mean")
 def contact_fraction(seg: Segment, dt: float, foot: str) -> np.ndarray:
     """Share of steps a foot (FL/FR/RL/RR) is in contact; foot='mean' averages the four feet."""
     return _select_foot(_contacts(seg).mean(axis=1), foot)
 
 
-@METRICS.register(requires=("feet_contacts", "feet_slip_speed"), foot="mean")
+@METRICS.register(requires=("feet_contacts", "feet_slip_speed"), unit="m/s", foot="mean")
 def foot_slip(seg: Segment, dt: float, foot: str) -> np.ndarray:
     """Mean horizontal foot speed while in contact, m/s (0 for a foot never in contact).
 
@@ -109,13 +109,13 @@ def foot_slip(seg: Segment, dt: float, foot: str) -> np.ndarray:
 # --- velocity -------------------------------------------------------------------------------------
 
 
-@METRICS.register(requires=("base_lin_vel", "command"))
+@METRICS.register(requires=("base_lin_vel", "command"), unit="m/s")
 def velocity_error(seg: Segment, dt: float) -> np.ndarray:
     """Mean |v_x - command v_x|, m/s (body frame)."""
     return np.abs(_component(seg, "base_lin_vel", 0) - _component(seg, "command", 0)).mean(axis=1)
 
 
-@METRICS.register(requires=("base_lin_vel", "command"), tolerance=0.3)
+@METRICS.register(requires=("base_lin_vel", "command"), unit="fraction of steps", tolerance=0.3)
 def on_command(seg: Segment, dt: float, tolerance: float) -> np.ndarray:
     """Share of steps whose |v_x - command v_x| is at most ``tolerance`` m/s: a gait criterion gated on it
     judges the gait only while the robot moves as commanded, so standing still earns no gait credit."""
@@ -123,19 +123,19 @@ def on_command(seg: Segment, dt: float, tolerance: float) -> np.ndarray:
     return (error <= tolerance).mean(axis=1)
 
 
-@METRICS.register(requires=("base_lin_vel",))
+@METRICS.register(requires=("base_lin_vel",), unit="m/s")
 def forward_velocity(seg: Segment, dt: float) -> np.ndarray:
     """Mean forward velocity v_x, m/s (body frame)."""
     return _component(seg, "base_lin_vel", 0).mean(axis=1)
 
 
-@METRICS.register(requires=("base_lin_vel",))
+@METRICS.register(requires=("base_lin_vel",), unit="m/s")
 def lateral_velocity_abs(seg: Segment, dt: float) -> np.ndarray:
     """Mean |v_y|, m/s (body frame): sideways drift."""
     return np.abs(_component(seg, "base_lin_vel", 1)).mean(axis=1)
 
 
-@METRICS.register(requires=("base_ang_vel",))
+@METRICS.register(requires=("base_ang_vel",), unit="rad/s")
 def yaw_rate_abs(seg: Segment, dt: float) -> np.ndarray:
     """Mean |yaw rate|, rad/s (body frame)."""
     return np.abs(_component(seg, "base_ang_vel", 2)).mean(axis=1)
@@ -144,31 +144,31 @@ def yaw_rate_abs(seg: Segment, dt: float) -> np.ndarray:
 # --- posture --------------------------------------------------------------------------------------
 
 
-@METRICS.register(requires=("base_height",), target=0.34)
+@METRICS.register(requires=("base_height",), unit="m", target=0.34)
 def height_error(seg: Segment, dt: float, target: float) -> np.ndarray:
     """Mean |base height above terrain - target|, m."""
     return np.abs(_component(seg, "base_height", 0) - target).mean(axis=1)
 
 
-@METRICS.register(requires=("base_rpy",))
+@METRICS.register(requires=("base_rpy",), unit="rad")
 def attitude_error(seg: Segment, dt: float) -> np.ndarray:
     """Mean |roll| + |pitch|, rad."""
     return (np.abs(_component(seg, "base_rpy", 0)) + np.abs(_component(seg, "base_rpy", 1))).mean(axis=1)
 
 
-@METRICS.register(requires=("projected_gravity",), threshold=0.8)
+@METRICS.register(requires=("projected_gravity",), unit="fraction of steps", threshold=0.8)
 def upright(seg: Segment, dt: float, threshold: float) -> np.ndarray:
     """Share of steps with projected gravity z < -threshold (tilt under ~37 deg for 0.8)."""
     return (_component(seg, "projected_gravity", 2) < -threshold).mean(axis=1)
 
 
-@METRICS.register(requires=("base_height",))
+@METRICS.register(requires=("base_height",), unit="m")
 def max_height(seg: Segment, dt: float) -> np.ndarray:
     """Highest base height above the terrain in the segment, m."""
     return _component(seg, "base_height", 0).max(axis=1)
 
 
-@METRICS.register(requires=("base_height_max",))
+@METRICS.register(requires=("base_height_max",), unit="m")
 def jump_height(seg: Segment, dt: float) -> np.ndarray:
     """Highest base height above the terrain since a foot first touched the ground, m: over a whole episode
     the jump, where ``max_height`` also counts the drop from the spawn (0 if the feet never touched)."""
@@ -193,7 +193,7 @@ def _largest_backward_turn(seg: Segment, low_deg: float, high_deg: float) -> np.
     return np.degrees(np.maximum((pitch[:, :1] - pitch).max(axis=1), 0.0))
 
 
-@METRICS.register(requires=("base_pitch_unwrapped",), max_deg=math.inf)
+@METRICS.register(requires=("base_pitch_unwrapped",), unit="deg", max_deg=math.inf)
 def backflip_rotation(seg: Segment, dt: float, max_deg: float) -> np.ndarray:
     """Largest backward (nose-up) rotation about the body's lateral (y) axis from the first step, degrees;
     >= 0.  Positive pitch is nose down, so backward rotation is the drop of ``base_pitch_unwrapped`` (which
@@ -203,14 +203,14 @@ def backflip_rotation(seg: Segment, dt: float, max_deg: float) -> np.ndarray:
     return _largest_backward_turn(seg, low_deg=-max_deg, high_deg=math.inf)
 
 
-@METRICS.register(requires=("base_pitch_unwrapped",), turn_deg=360.0)
+@METRICS.register(requires=("base_pitch_unwrapped",), unit="deg", turn_deg=360.0)
 def flip_overturn(seg: Segment, dt: float, turn_deg: float) -> np.ndarray:
     """Largest backward rotation beyond ``turn_deg`` back from upright in the segment, degrees; >= 0: how
     far a flip tumbled on into a second turn (0 for one clean flip or less)."""
     return _largest_backward_turn(seg, low_deg=-math.inf, high_deg=-turn_deg)
 
 
-@METRICS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"),
+@METRICS.register(requires=("base_pitch_unwrapped", "projected_gravity", "feet_contacts"), unit="fraction of steps",
                   turn_deg=360.0, margin_deg=30.0, threshold=0.8, min_feet=3)
 def flip_landed(seg: Segment, dt: float, turn_deg: float, margin_deg: float, threshold: float,
                 min_feet: int) -> np.ndarray:
@@ -225,13 +225,13 @@ def flip_landed(seg: Segment, dt: float, turn_deg: float, margin_deg: float, thr
 # --- contacts of the body -------------------------------------------------------------------------
 
 
-@METRICS.register(requires=("base_contact",))
+@METRICS.register(requires=("base_contact",), unit="fraction of steps")
 def base_contact_rate(seg: Segment, dt: float) -> np.ndarray:
     """Share of steps the base or a hip touches the ground."""
     return (_component(seg, "base_contact", 0) > 0.5).mean(axis=1)
 
 
-@METRICS.register(requires=("collisions",))
+@METRICS.register(requires=("collisions",), unit="fraction of steps")
 def collision_rate(seg: Segment, dt: float) -> np.ndarray:
     """Share of steps with at least one penalised body (thigh, calf) on the ground."""
     return (_component(seg, "collisions", 0) > 0.5).mean(axis=1)

@@ -172,35 +172,42 @@ def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str
     return 1 if "failed" in states else 0
 
 
-def metric_columns(metric: str) -> list[str]:
-    """``--metric a,b`` as the report's columns: an eval metric group (``velocity_tracking``, ``gait``) is the
-    rows ``lapp eval`` writes for it (``velocity_error``, ``forward_velocity``); any other name is itself."""
-    from lapp_cli.evaluation.metrics import rows
-
-    names = [m.strip() for m in metric.split(",") if m.strip()]
-    return list(dict.fromkeys(row.label for name in names for row in rows(name)))
-
-
 def run_report(folders: list[Path], console: Console, json_out: bool = False, out: Path | None = None,
-               metric: str | None = None) -> int:
-    from lapp_cli.sweep.report import curves, load_summary, markdown
+               metric: str | None = None, markdown_out: bool = False, checkpoints: bool = False) -> int:
+    """Tables on ``console`` (rich, to its width), or Markdown (``markdown_out``) or JSON alone on its file;
+    ``out`` adds report.md (every table), report.json and curves.png. What the curves leave out is a note
+    on stderr."""
+    from lapp_cli.spec.errors import note_line
+    from lapp_cli.sweep.report import choose_metrics, curves, load_summary, markdown, requested, rich_tables
 
     if not folders:
         raise SpecError(None, "SWEEP", "give one or more sweep folders")
-    names = metric_columns(metric) if metric else None
-    summary = load_summary(folders, names)
-    table = markdown(summary)
-    console.file.write(json.dumps(summary) + "\n" if json_out else table)
-    console.file.flush()
+    if json_out and markdown_out:
+        raise SpecError(None, "--markdown", "give --json or --markdown, not both: each is all that is printed")
+    summary = load_summary(folders, requested(metric))
+    names = choose_metrics(summary, metric)
+    if json_out:
+        console.file.write(json.dumps(summary) + "\n")
+        console.file.flush()
+    elif markdown_out:
+        console.file.write(markdown(summary, names, checkpoints=checkpoints))
+        console.file.flush()
+    else:
+        for table in rich_tables(summary, names, checkpoints=checkpoints, width=console.width):
+            console.print(table)
     if out is not None:
         from lapp_cli.io import atomic_write_text, check_writable
 
         check_writable(out, "--out", directory=True)
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "report.md", table)
+        atomic_write_text(out / "report.md", markdown(summary, names))
         atomic_write_text(out / "report.json", json.dumps(summary, indent=1))
-        shown = names or sorted({m for c in summary["cells"] for p in c["checkpoints"] for m in p["metrics"]})[:4]
-        curves(summary, out / "curves.png", shown)
-        if not json_out:
-            _say(console, f"wrote {out / 'report.md'}, {out / 'report.json'}, {out / 'curves.png'}")
+        drawn, left_out = curves(summary, out / "curves.png", names)
+        for line in left_out:
+            note_line(line)
+        wrote = f"wrote {out / 'report.md'}, {out / 'report.json'}" + (f", {out / 'curves.png'}" if drawn else "")
+        if json_out or markdown_out:
+            note_line(wrote)
+        else:
+            _say(console, wrote)
     return 0

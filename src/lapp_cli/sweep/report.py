@@ -4,6 +4,11 @@ Per task x setting (a cell): at each evaluated iteration, the mean and standard 
 each metric's episode mean; with a criterion, per seed the minutes of training and env steps to the first
 checkpoint meeting it (a seed that never met it counts as not reached, and the median of a cell whose
 median seed did not reach it is "not reached").
+
+What is shown by default comes from the sweep file: the metrics its [eval] names one by one, speed error,
+foot slip and falls, and its [eval.criterion]'s. Headers and axes carry each metric's unit, declared with the
+metric (``lapp_cli.metrics``; the eval flags' in ``lapp_cli.evaluation.metrics``). Only the kept JSON is
+read, and the Markdown depends on nothing but the folders: the docs embed it (``docs_tables``).
 """
 
 from __future__ import annotations
@@ -118,56 +123,203 @@ def summarize(spec: SweepSpec, cells: list[Cell], metrics: Sequence[str] | None 
                                                   for r in reached])}
         out.append(entry)
     return {"sweep": spec.sweep.name, "seeds": spec.sweep.seeds, "iterations": spec.sweep.iterations,
-            "criterion": {m: b.model_dump(exclude_none=True) for m, b in criterion.items()}, "cells": out}
+            "criterion": {m: b.model_dump(exclude_none=True) for m, b in criterion.items()},
+            "eval_metrics": list(spec.eval.metrics), "cells": out}
+
+
+# The quantities a legged sweep is judged on (speed, slip, falls): shown beside the sweep's own metrics and its
+# criterion's wherever the sweep evaluated them.
+CORE = ("velocity_error", "foot_slip", "fall_rate")
+
+
+def measured(summary: dict[str, Any]) -> list[str]:
+    """Every metric some evaluated checkpoint has, sorted."""
+    return sorted({m for c in summary["cells"] for p in c["checkpoints"] for m in p["metrics"]})
+
+
+def default_metrics(summary: dict[str, Any]) -> list[str]:
+    """What the sweep file says it is about: the metrics its [eval] names one by one (the task's own, such as
+    sync_error or cadence, rather than the groups velocity_tracking and gait), then speed error, foot slip and
+    falls, then the rest of its [eval.criterion]; of those, what some checkpoint has."""
+    from lapp_cli.evaluation.metrics import rows
+
+    own = [rows(n)[0].label for n in summary.get("eval_metrics", []) if n != "all" and len(rows(n)) == 1]
+    have = set(measured(summary))
+    return [m for m in dict.fromkeys([*(m for m in own if m not in CORE), *CORE, *summary["criterion"]])
+            if m in have]
+
+
+def requested(metric: str | None) -> list[str] | None:
+    """The eval rows ``--metric a,b`` names, as the sweep file's [eval] names them (``velocity_tracking`` is
+    ``velocity_error`` and ``forward_velocity``); None for every one (no ``--metric``, or ``all``)."""
+    from lapp_cli.evaluation.metrics import rows
+
+    names = [n.strip() for n in (metric or "").split(",") if n.strip()]
+    if not names or "all" in names:
+        return None
+    return list(dict.fromkeys(r.label for n in names for r in rows(n)))
+
+
+def choose_metrics(summary: dict[str, Any], metric: str | None) -> list[str]:
+    """The columns and panels: those ``--metric`` names (``all``: every measured one), or the defaults.
+    SpecError for a name no checkpoint has."""
+    from lapp_cli.evaluation.metrics import rows
+
+    if metric is None:
+        return default_metrics(summary)
+    have = measured(summary)
+    out: list[str] = []
+    for name in (n.strip() for n in metric.split(",")):
+        if not name:
+            continue
+        labels = have if name == "all" else [r.label for r in rows(name) if r.label in have]
+        if not labels:
+            raise SpecError(None, "--metric", f"no evaluated checkpoint has {name!r}; these have: "
+                            f"{', '.join(have) or 'none (nothing is evaluated yet)'}")
+        out += [m for m in labels if m not in out]
+    return out
+
+
+def header(label: str) -> str:
+    """A column's or axis' name: the quantity and its unit, e.g. "touchdown rate FL (1/s)"."""
+    from lapp_cli.evaluation.metrics import unit_of
+
+    unit = unit_of(label)
+    return label.replace("_", " ") + (f" ({unit})" if unit else "")
 
 
 def _pm(stat: dict[str, float] | None) -> str:
-    return "–" if stat is None else f"{stat['mean']:.3g} ± {stat['std']:.2g}"
+    """mean ± std over seeds; one seed's value alone (its std of 0 would read as agreement)."""
+    if stat is None:
+        return "–"
+    return f"{stat['mean']:.3g}" + ("" if stat.get("n", 2) == 1 else f" ± {stat['std']:.2g}")
 
 
 def _steps(value: float) -> str:
     return f"{value / 1e6:.2f} M" if value >= 1e5 else f"{int(value):,}"
 
 
-def markdown(summary: dict[str, Any]) -> str:
-    """A summary table (the last iteration every seed of a cell reached) and one table per cell."""
+TO_CRITERION = ("reached criterion", "minutes to criterion (median)", "env steps to criterion (median)",
+                "labels to criterion (median)")
+
+
+def _last(cell: dict[str, Any]) -> dict[str, Any] | None:
+    """The last checkpoint every seed was evaluated at (else the last one any was)."""
+    full = [p for p in cell["checkpoints"] if p["seeds"] == len(cell["seeds"])]
+    return full[-1] if full else (cell["checkpoints"][-1] if cell["checkpoints"] else None)
+
+
+def summary_table(summary: dict[str, Any], names: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """(header, rows): per task x setting, each metric at its last checkpoint and the time to the criterion."""
     cells = summary["cells"]
-    names = sorted({m for c in cells for p in c["checkpoints"] for m in p["metrics"]})
     crit = any("to_criterion" in c for c in cells)
-    head = ["task", "setting", "seeds", "iteration", *names] + (["reached", "minutes (median)",
-                                                                 "env steps (median)", "labels (median)"]
-                                                                if crit else [])
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = ["task", "setting", "seeds", "at iteration", *(header(n) for n in names), *(TO_CRITERION if crit else ())]
+    rows = []
     for c in cells:
-        full = [p for p in c["checkpoints"] if p["seeds"] == len(c["seeds"])]
-        last = full[-1] if full else (c["checkpoints"][-1] if c["checkpoints"] else None)
+        last = _last(c)
         row = [c["task"], c["setting"], str(len(c["seeds"])), "–" if last is None else
-               f"{last['iteration']}" + ("" if last in full else f" ({last['seeds']} seeds)")]
+               f"{last['iteration']}" + ("" if last["seeds"] == len(c["seeds"]) else f" ({last['seeds']} seeds)")]
         row += [_pm(None if last is None else last["metrics"].get(n)) for n in names]
         if crit and "to_criterion" not in c:  # a folder without a criterion, beside one with
-            row += ["–"] * 4
+            row += ["–"] * len(TO_CRITERION)
         elif crit:
             t = c["to_criterion"]
             row += [f"{t['reached']}/{t['of']}",
                     "not reached" if t["minutes_median"] is None else f"{t['minutes_median']:.1f}",
                     "not reached" if t["env_steps_median"] is None else _steps(t["env_steps_median"]),
                     "not reached" if t.get("labels_median") is None else f"{t['labels_median']:,.0f}"]
-        lines.append("| " + " | ".join(row) + " |")
-    for c in cells:
-        if not c["checkpoints"]:
-            continue
-        lines += ["", f"**{c['task']} / {c['setting']}** (mean ± std over seeds)", "",
-                  "| iteration | seeds | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 2)]
-        for p in c["checkpoints"]:
-            lines.append(f"| {p['iteration']} | {p['seeds']} | " + " | ".join(_pm(p["metrics"].get(n))
-                                                                         for n in names) + " |")
-    if crit:
-        bounds = ", ".join(f"{m} {'≥ ' + format(b['min'], 'g') if 'min' in b else ''}"
-                           f"{' and ' if 'min' in b and 'max' in b else ''}"
-                           f"{'≤ ' + format(b['max'], 'g') if 'max' in b else ''}"
-                           for m, b in summary["criterion"].items())
-        lines += ["", f"Criterion: {bounds}; minutes are training time to that checkpoint, summed over resumes."]
+        rows.append(row)
+    return head, rows
+
+
+def checkpoint_table(cell: dict[str, Any], names: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """(header, rows): a cell's metrics at each evaluated checkpoint."""
+    return (["iteration", "seeds", *(header(n) for n in names)],
+            [[str(p["iteration"]), str(p["seeds"]), *(_pm(p["metrics"].get(n)) for n in names)]
+             for p in cell["checkpoints"]])
+
+
+def _bound(bound: dict[str, float]) -> str:
+    return " and ".join(f"{op} {bound[key]:g}" for key, op in (("min", "≥"), ("max", "≤")) if key in bound)
+
+
+def caption(summary: dict[str, Any]) -> str:
+    text = "Mean ± std over seeds at the last iteration every seed was evaluated at."
+    if summary["criterion"]:
+        bounds = ", ".join(f"{m} {_bound(b)}" for m, b in summary["criterion"].items())
+        text += (f" Criterion: {bounds}; minutes are training time to the first checkpoint meeting it, summed over "
+                 "resumes (a seed that never met it counts as slower than any that did).")
+    return text
+
+
+def _cell_title(cell: dict[str, Any]) -> str:
+    return f"{cell['task']} / {cell['setting']}"
+
+
+def _md_table(head: list[str], rows: list[list[str]]) -> list[str]:
+    def line(values: list[str]) -> str:
+        return "| " + " | ".join(v.replace("|", "\\|") for v in values) + " |"
+
+    return [line(head), "|" + "---|" * len(head), *(line(r) for r in rows)]
+
+
+def markdown(summary: dict[str, Any], names: Sequence[str] | None = None, checkpoints: bool = True) -> str:
+    """The summary table and its caption, then (``checkpoints``) one table per cell over its checkpoints.
+    Nothing in it depends on when or where it is made: the same folders give the same bytes."""
+    names = measured(summary) if names is None else list(names)
+    lines = [*_md_table(*summary_table(summary, names)), "", caption(summary)]
+    for c in summary["cells"] if checkpoints else ():
+        if c["checkpoints"]:
+            lines += ["", f"**{_cell_title(c)}** (mean ± std over seeds)", "", *_md_table(*checkpoint_table(c, names))]
     return "\n".join(lines) + "\n"
+
+
+def _groups(widths: list[int], room: int) -> list[list[int]]:
+    """Consecutive column indices packed into groups that fit ``room`` characters (one column at least)."""
+    groups: list[list[int]] = [[]]
+    used = 0
+    for k, w in enumerate(widths):
+        if groups[-1] and used + w + 3 > room:
+            groups.append([])
+            used = 0
+        groups[-1].append(k)
+        used += w + 3  # the column's padding and separator
+    return groups
+
+
+def rich_tables(summary: dict[str, Any], names: Sequence[str], checkpoints: bool = False, width: int = 80
+                ) -> list[Any]:
+    """The tables of ``markdown`` for a terminal ``width`` wide: the summary turned (a row per quantity, a
+    column per task x setting), and any table wider than the terminal cut into several with the same rows."""
+    from rich import box
+    from rich.table import Table
+    from rich.text import Text
+
+    def table(head: list[str], rows: list[list[str]], keys: int, title: str | None = None) -> list[Table]:
+        """``head``/``rows`` as tables that fit: the first ``keys`` columns in each, the others shared out."""
+        def fit(k: int) -> int:
+            return max(max((len(r[k]) for r in rows), default=0), min(len(head[k]), 24))
+
+        room = width - sum(fit(k) + 3 for k in range(keys))
+        out = []
+        for group in _groups([fit(k) for k in range(keys, len(head))], room):
+            cols = [*range(keys), *(keys + k for k in group)]
+            t = Table(box=box.SIMPLE_HEAD, title=title if not out else None, title_justify="left", pad_edge=False)
+            for k in cols:
+                t.add_column(head[k], overflow="fold", justify="left" if k < keys else "right")
+            for row in rows:
+                t.add_row(*(row[k] for k in cols))
+            out.append(t)
+        return out
+
+    head, rows = summary_table(summary, names)
+    turned = [["", *(_cell_title(c) for c in summary["cells"])],
+              [[field, *(row[k] for row in rows)] for k, field in enumerate(head) if k >= 2]]
+    shown: list[Any] = [*table(*turned, keys=1), Text(caption(summary))]
+    for c in summary["cells"] if checkpoints else ():
+        if c["checkpoints"]:
+            shown += table(*checkpoint_table(c, names), keys=2, title=f"{_cell_title(c)} (mean ± std over seeds)")
+    return shown
 
 
 def metric_curve(cell: dict[str, Any], metric: str) -> tuple[list[int], Any, Any] | None:
@@ -187,7 +339,9 @@ def metric_curve(cell: dict[str, Any], metric: str) -> tuple[list[int], Any, Any
             np.array([[s["min"] for s in stats], [s["max"] for s in stats]]))
 
 
-CURVE_TAGS = (("env reward per step", "reward/env_step_mean"), ("preference reward per step", "reward/pref_step_mean"))
+# (panel title, y axis, TensorBoard tag)
+CURVE_TAGS = (("env reward", "r_E per env step", "reward/env_step_mean"),
+              ("preference reward", "r_p per env step", "reward/pref_step_mean"))
 
 
 def reward_curve(cell: dict[str, Any], tag: str,
@@ -205,14 +359,54 @@ def reward_curve(cell: dict[str, Any], tag: str,
     return steps, values.mean(axis=0), np.stack([values.min(axis=0), values.max(axis=0)]), len(series)
 
 
-def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
-    """One panel per quantity, a line per cell (mean over seeds) in a band (min to max over seeds)."""
+@dataclass
+class Panel:
+    title: str
+    ylabel: str
+    series: list[tuple[int, str, Any, Any, Any]]  # (cell index, legend label, iterations, mean, band)
+    bound: dict[str, float] = field(default_factory=dict)  # the criterion's, drawn dashed
+    fraction: bool = False  # a share (of episodes, of steps): drawn on 0..1
 
-    from lapp_cli.evaluation.plots import _figure, read_scalars
+
+def panels(summary: dict[str, Any], metrics: Sequence[str],
+           scalars_of: Callable[[str | None], dict]) -> tuple[list[Panel], list[str]]:
+    """The panels with something to draw, and one line per reason others were left out."""
+    from lapp_cli.evaluation.metrics import unit_of
+
+    out: list[Panel] = []
+    no_events: list[str] = []
+    for title, ylabel, tag in CURVE_TAGS:
+        series = []
+        for k, c in enumerate(summary["cells"]):
+            curve = reward_curve(c, tag, scalars_of)
+            if curve is not None and len(curve[0]):
+                steps, mean, band, logged = curve
+                partial = f" ({logged} of {len(c['seeds'])} seeds)" if logged < len(c["seeds"]) else ""
+                series.append((k, _cell_title(c) + partial, steps, mean, band))
+        if series:
+            out.append(Panel(title, ylabel, series))
+        else:
+            no_events.append(title)
+    notes = [f"left out of the curves: {', '.join(no_events)} (no trial's run folder with TensorBoard events is "
+             "left; the kept results/ folders keep eval.json only)"] if no_events else []
+    for metric in metrics:
+        series = [(k, _cell_title(c), *curve) for k, c in enumerate(summary["cells"])
+                  if (curve := metric_curve(c, metric)) is not None and len(curve[0])]
+        if series:
+            out.append(Panel(metric, header(metric), series, summary["criterion"].get(metric, {}),
+                             unit_of(metric).startswith("fraction of")))
+        else:
+            notes.append(f"left out of the curves: {metric} (no checkpoint of any trial has it)")
+    return out, notes
+
+
+def event_scalars() -> Callable[[str | None], dict]:
+    """A trial's run folder -> its TensorBoard scalars ({} when gone), each folder read once."""
+    from lapp_cli.evaluation.plots import read_scalars
 
     read: dict[str, dict] = {}
 
-    def scalars_of(run: str | None) -> dict:  # each run's event files read once, not once per panel
+    def scalars_of(run: str | None) -> dict:
         if run is None:
             return {}
         if run not in read:
@@ -220,48 +414,72 @@ def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> Path:
             read[run] = read_scalars(events) if events.is_dir() else {}
         return read[run]
 
-    panels: list[tuple[str, str]] = [(title, tag) for title, tag in CURVE_TAGS] + [(m, "") for m in metrics]
-    fig = _figure((6.0 * min(3, len(panels)), 4.2 * math.ceil(len(panels) / 3)))
-    axes = fig.subplots(math.ceil(len(panels) / 3), min(3, len(panels)), squeeze=False).ravel()
-    for ax, (title, tag) in zip(axes, panels, strict=False):
-        ax.set_title(title)
-        ax.set_xlabel("iteration")
+    return scalars_of
+
+
+def figure(summary: dict[str, Any], metrics: Sequence[str],
+           scalars_of: Callable[[str | None], dict] | None = None) -> tuple[Any, list[str]]:
+    """One panel per quantity with data, a line per cell (mean over seeds) in a band (min to max over seeds),
+    every axis named with its unit; None when no panel has data. And one line per panel left out."""
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import MaxNLocator
+
+    from lapp_cli.evaluation.plots import _figure
+
+    shown, notes = panels(summary, metrics, scalars_of or event_scalars())
+    if not shown:
+        return None, notes
+    cols = {4: 2, 7: 4, 8: 4}.get(len(shown), min(3, len(shown)))  # the fewest empty places
+    fig = _figure((5.2 * cols, 3.6 * math.ceil(len(shown) / cols) + 0.6))
+    axes = fig.subplots(math.ceil(len(shown) / cols), cols, squeeze=False).ravel()
+    for ax, panel in zip(axes, shown, strict=False):
+        ax.set_title(panel.title)
+        ax.set_xlabel("PPO iteration")
+        ax.set_ylabel(panel.ylabel)
         ax.grid(alpha=0.3)
-        for k, c in enumerate(summary["cells"]):
-            label, colour = f"{c['task']} / {c['setting']}", f"C{k % 10}"  # one colour per cell in every panel
-            if tag:
-                curve = reward_curve(c, tag, scalars_of)
-                if curve is None:
-                    continue
-                steps, mean, band, logged = curve
-                if logged < len(c["seeds"]):  # the others' run folders are gone (a kept sweep has none)
-                    label += f" ({logged} of {len(c['seeds'])} seeds)"
-            else:
-                curve = metric_curve(c, title)
-                if curve is None:
-                    continue
-                steps, mean, band = curve
-            if len(steps) == 0:
-                continue
-            ax.plot(steps, mean, label=label, color=colour)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        for k, label, steps, mean, band in panel.series:
+            colour = f"C{k % 10}"  # one colour per cell in every panel
+            ax.plot(steps, mean, color=colour, label=label, marker="." if len(steps) < 30 else None)
             ax.fill_between(steps, band[0], band[1], color=colour, alpha=0.2)
-        if ax.lines:
-            ax.legend(fontsize=8)
-    for ax in axes[len(panels):]:
+        for op, value in (("≥", panel.bound.get("min")), ("≤", panel.bound.get("max"))):
+            if value is not None:
+                ax.axhline(value, color="0.35", linestyle="--", linewidth=1)
+                ax.annotate(f"criterion {op} {value:g}", (1, value), xycoords=("axes fraction", "data"),
+                            ha="right", va="bottom", fontsize=8, color="0.35")
+        if panel.fraction:
+            ax.set_ylim(-0.03, 1.03)
+        if any(label != _cell_title(summary["cells"][k]) for k, label, *_ in panel.series):
+            ax.legend(fontsize=8)  # the seeds a reward curve has, where some run folders are gone
+    for ax in axes[len(shown):]:
         ax.set_visible(False)
+    cells = summary["cells"]
+    fig.legend([Line2D([], [], color=f"C{k % 10}") for k in range(len(cells))], [_cell_title(c) for c in cells],
+               loc="outside lower center", ncols=min(cols + 1, len(cells)), fontsize=9, frameon=False)
     fig.suptitle(f"sweep {summary['sweep']}: mean over seeds, band = lowest to highest seed")
+    return fig, notes
+
+
+def curves(summary: dict[str, Any], path: Path, metrics: Sequence[str]) -> tuple[bool, list[str]]:
+    """``figure`` as a PNG at ``path``: whether it was written (not when no panel has data), and what was left
+    out."""
+    fig, notes = figure(summary, metrics)
+    if fig is None:
+        return False, [*notes, f"{path} not written: no panel has data"]
     fig.savefig(path)
-    return path
+    return True, notes
 
 
-def load_summary(paths: Sequence[Path], metrics: Sequence[str] | None = None) -> dict[str, Any]:
-    """One summary over one or more sweep folders (their cells side by side).
+def load_summary(paths: Sequence[Path], metrics: Sequence[str] | None = None, root: Path | None = None
+                 ) -> dict[str, Any]:
+    """One summary over one or more sweep folders (their cells side by side); ``root``: where relative paths
+    start (default: the working folder), the paths as given naming the folders.
 
     A task x setting that two folders share (the same method re-run after a change, say) keeps one row
     per folder, its setting named with the folder it came from."""
     merged: dict[str, Any] | None = None
     for path in paths:
-        spec, cells = load_cells(SweepDir(path))
+        spec, cells = load_cells(SweepDir(path if root is None else root / path))
         summary = summarize(spec, cells, metrics)
         for cell in summary["cells"]:
             cell["sweep_dir"] = str(path)
@@ -270,6 +488,7 @@ def load_summary(paths: Sequence[Path], metrics: Sequence[str] | None = None) ->
         else:
             merged["cells"] += summary["cells"]
             merged["criterion"] = merged["criterion"] or summary["criterion"]
+            merged["eval_metrics"] = list(dict.fromkeys([*merged["eval_metrics"], *summary["eval_metrics"]]))
             merged["sweep"] += f", {summary['sweep']}"
     assert merged is not None
     shared = Counter((c["task"], c["setting"]) for c in merged["cells"])
