@@ -96,3 +96,16 @@ def test_third_party_backend_found_by_entry_point(tmp_path: Path) -> None:
     assert out.stdout.strip() == "toysim toy", out.stderr
     out = lapp("tasks", "validate", str(task))  # without the package: a clear error
     assert out.returncode == 2 and "unknown backend 'toysim'" in out.stderr
+
+
+def test_a_missing_run_or_no_runs_at_all_is_said_plainly(tmp_path: Path) -> None:
+    for command in ("eval", "play", "plot", "export", "compare"):
+        out = lapp(command, str(tmp_path / "nowhere"), cwd=tmp_path)
+        assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+        assert f"{tmp_path / 'nowhere'}: does not exist" in out.stderr and "spec.toml" not in out.stderr, command
+        out = lapp(command, "latest", cwd=tmp_path)
+        assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+        assert "no runs under runs/ yet" in out.stderr and "lapp train plane" in out.stderr, command
+        assert "resume" not in out.stderr, command
+    out = lapp("train", "--resume", "latest", cwd=tmp_path)
+    assert out.returncode == 2 and "no runs under runs/ yet; train one first, e.g. lapp train plane" in out.stderr

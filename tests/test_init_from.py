@@ -102,14 +102,14 @@ def test_a_policy_that_does_not_fit_is_refused_with_one_line_and_no_run_folder(
     assert out.returncode == 2
     assert "Traceback" not in out.stderr + out.stdout
     lines = [line for line in (out.stderr + out.stdout).splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: train.init_from: the policy of"), lines
+    assert len(lines) == 1 and lines[0].startswith("error: --init-from: train.init_from: the policy of"), lines
     assert "observation.policy.base_lin_vel scale is 2 in the source, 1 here" in lines[0]
     assert "ppo.actor_hidden is [32, 32] in the source, [64, 64] here" in lines[0]
     assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize(("which", "expected"), [("{run}:7", "no checkpoint 7 (have: 2, 4)"),
-                                                 ("{run}/nowhere", "not a run directory")])
+                                                 ("{run}/nowhere", "does not exist")])
 def test_a_missing_source_is_one_clear_error(tmp_path: Path, source_run: RunDir, which: str, expected: str) -> None:
     out = _lapp("train", "plane", "--init-from", which.format(run=source_run.path), *_small_sets(tmp_path / "runs"))
     assert out.returncode == 2 and "Traceback" not in out.stderr

@@ -267,6 +267,60 @@ def test_a_damaged_checkpoint_file_is_one_line_on_eval(run: RunDir, name: str, d
     assert digest(run) == before
 
 
+def _damaged_newest(run: RunDir) -> Path:
+    """A complete checkpoint 000004 (a copy of 000002) named by ``latest``, then its meta.json damaged."""
+    newer = run.checkpoints / "000004"
+    shutil.copytree(run.checkpoints / "000002", newer)
+    meta = json.loads((newer / "meta.json").read_text())
+    (newer / "meta.json").write_text(json.dumps({**meta, "iteration": 4}))
+    (run.path / "latest").write_text("000004")
+    assert run.latest_checkpoint() == newer
+    (newer / "meta.json").write_bytes(b"{\"iteration\": 4, \"fi")  # cut off mid-write
+    return newer / "meta.json"
+
+
+def test_eval_falls_back_to_the_newest_complete_checkpoint_and_says_so(run: RunDir) -> None:
+    damaged = _damaged_newest(run)
+    before = digest(run)
+    out = lapp("eval", str(run.path), "--episodes", "1", "--metric", "fall_rate", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["checkpoint"] == 2  # stdout stays the one JSON object
+    notes = [line for line in out.stderr.splitlines() if line.strip()]
+    assert notes == [f"note: {run.path}: using checkpoint 000002, the newest complete one: skipped 000004 "
+                     "(meta.json is damaged)"], out.stderr
+    line = one_line_error(lapp("eval", str(run.path), "--episodes", "1", "--metric", "fall_rate",
+                               "--checkpoint", "4"))
+    assert line.startswith(f"error: {damaged}: checkpoint 4 is incomplete: meta.json is damaged"), line
+    assert "the newest complete one is 2" in line
+    assert digest(run) == before
+
+
+def test_export_plot_and_play_fall_back_as_eval_does(run: RunDir, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    damaged = _damaged_newest(run)
+    note = f"note: {run.path}: using checkpoint 000002, the newest complete one: skipped 000004 (meta.json is damaged)"
+    calls = {
+        "export": lambda checkpoint: run_export(run.path, "onnx", quiet(), checkpoint=checkpoint),
+        "plot": lambda checkpoint: run_plot(run.path, quiet(), out=tmp_path / "plots", checkpoint=checkpoint),
+    }
+    for name, call in calls.items():
+        capsys.readouterr()
+        assert call("latest") == 0, name
+        assert capsys.readouterr().err.split("\n")[0] == note, name
+        with pytest.raises(SpecError) as info:
+            call("4")
+        assert info.value.file == str(damaged) and "meta.json is damaged" in str(info.value), name
+    assert (run.path / "export" / "policy_000002.onnx").is_file()  # named by the checkpoint it holds
+    assert (tmp_path / "plots" / "gait.png").is_file()
+    # play renders in a process of its own (the OpenGL platform is chosen before MuJoCo is imported)
+    play = ["play", str(run.path), "--frames", str(tmp_path / "frames"), "--seconds", "0.1", "--width", "64",
+            "--height", "48"]
+    out = lapp(*play)
+    assert out.returncode == 0 and out.stderr.splitlines()[0] == note, out.stderr
+    assert list((tmp_path / "frames").glob("frame_*.png"))
+    assert str(damaged) in one_line_error(lapp(*play, "--checkpoint", "4"))
+
+
 def test_damaged_files_and_bad_arguments_through_the_cli(run: RunDir) -> None:
     (run.checkpoints / "000002" / "dataset.npz").write_bytes(b"PK\x03\x04 not a zip")
     before = digest(run)
@@ -335,7 +389,7 @@ def test_failed_relabel_rounds_are_counted_and_stop_the_run(tmp_path: Path) -> N
                           "llm.max_failed_rounds=2", "llm.on_failure='stop'"]), env=env)
     assert out.returncode == 1, out.stderr + out.stdout
     assert "2 labelling rounds in a row gave no usable label" in out.stdout
-    assert "labels at iteration 0: 2 pairs, 0 usable, 2 dropped" in out.stdout
+    assert "relabel after iteration 1: 2 pairs, 0 usable, 2 dropped" in out.stdout
     assert "1 failed requests, 1 failed prompts" in out.stdout and "HTTP 429" in out.stdout
     assert "labels 24 (2 dropped, 1 failed requests, 1 failed prompts, 1 failed rounds in a row)" in out.stdout
     assert "cost unknown" in out.stdout and "$0.0000" not in out.stdout

@@ -1,11 +1,22 @@
-"""Finding task files by name or path."""
+"""Finding task files by name or path.
+
+One lookup serves ``lapp tasks list``, ``tasks show``, ``train`` and the rest: a task name is the stem of a
+``.toml`` file in the task folders, searched in order ($LAPP_TASKS_DIR, ./tasks, the shipped tasks); a
+name found in an earlier folder shadows the same name further down.
+"""
 
 from __future__ import annotations
 
+import difflib
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 from lapp_cli.spec.errors import SpecError
+
+ENV_DIR = "$LAPP_TASKS_DIR"
+LOCAL = "local"
+SHIPPED = "shipped"
 
 
 def shipped_dir() -> Path:
@@ -18,26 +29,58 @@ def shipped_dir() -> Path:
     return here.parents[1]
 
 
+def task_sources() -> list[tuple[str, Path]]:
+    """The task folders that exist, in lookup order, each with where it comes from ($LAPP_TASKS_DIR, local
+    (./tasks) or shipped).  A folder named twice counts once; the shipped folder is "shipped" even when it is
+    also ./tasks (in the source checkout)."""
+    candidates = []
+    if os.environ.get("LAPP_TASKS_DIR"):
+        candidates.append((ENV_DIR, Path(os.environ["LAPP_TASKS_DIR"])))
+    candidates.append((LOCAL, Path.cwd() / "tasks"))
+    shipped = (shipped_dir() / "tasks").resolve()
+    candidates.append((SHIPPED, shipped))
+    out: list[tuple[str, Path]] = []
+    for source, folder in candidates:
+        if not _is_dir(folder):
+            continue
+        resolved = folder.resolve()
+        if resolved in [f for _, f in out]:
+            continue
+        out.append((SHIPPED if resolved == shipped else source, resolved))
+    return out
+
+
 def task_dirs() -> list[Path]:
     """Where task names are looked up: $LAPP_TASKS_DIR, ./tasks, then the shipped tasks (``shipped_dir()``)."""
-    dirs = []
-    if os.environ.get("LAPP_TASKS_DIR"):
-        dirs.append(Path(os.environ["LAPP_TASKS_DIR"]))
-    dirs.append(Path.cwd() / "tasks")
-    dirs.append(shipped_dir() / "tasks")
-    seen: list[Path] = []
-    for d in dirs:
-        if d.is_dir() and d.resolve() not in seen:
-            seen.append(d.resolve())
-    return seen
+    return [folder for _, folder in task_sources()]
+
+
+@dataclass(frozen=True)
+class TaskFile:
+    """A task name and the file it resolves to; ``shadows``: the sources of same-named files it hides."""
+
+    name: str
+    path: Path
+    source: str
+    shadows: tuple[str, ...] = ()
+
+
+def find_tasks() -> dict[str, TaskFile]:
+    """Every task name in the task folders and the file it resolves to, sorted by name."""
+    found: dict[str, TaskFile] = {}
+    for source, folder in task_sources():
+        for path in sorted(folder.glob("*.toml")):
+            if path.stem not in found:
+                found[path.stem] = TaskFile(path.stem, path, source)
+            else:
+                first = found[path.stem]
+                found[path.stem] = TaskFile(first.name, first.path, first.source, (*first.shadows, source))
+    return dict(sorted(found.items()))
 
 
 def list_tasks() -> list[Path]:
-    for d in task_dirs():
-        files = sorted(d.glob("*.toml"))
-        if files:
-            return files
-    return []
+    """The file of every task name (``find_tasks``)."""
+    return [task.path for task in find_tasks().values()]
 
 
 def resolve_task(name_or_path: str) -> Path:
@@ -52,12 +95,14 @@ def resolve_task(name_or_path: str) -> Path:
         return path
     if _is_dir(path):  # `lapp tasks show tasks/`: say so rather than "no such task"
         raise SpecError(path, None, "is a folder; expected a task file (.toml) or a task name")
-    if path.suffix != ".toml" and os.sep not in name_or_path:
-        for d in task_dirs():
-            if is_file(d / f"{name_or_path}.toml"):
-                return d / f"{name_or_path}.toml"
-    known = ", ".join(p.stem for p in list_tasks()) or "none found"
-    raise SpecError(name_or_path, None, f"no such task file or task name (known tasks: {known})")
+    tasks = find_tasks()
+    if path.suffix != ".toml" and os.sep not in name_or_path and name_or_path in tasks:
+        return tasks[name_or_path].path
+    close = difflib.get_close_matches(Path(name_or_path).stem, list(tasks), n=1, cutoff=0.6)
+    hint = f"did you mean {close[0]}? " if close else ""
+    known = ", ".join(tasks) or "none found"
+    raise SpecError(name_or_path, None, f"no such task file or task name; {hint}(known tasks: {known}; "
+                    "see lapp tasks list)")
 
 
 def _is_dir(path: Path) -> bool:

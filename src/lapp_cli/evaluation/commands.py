@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 from lapp_cli.evaluation import metrics as eval_metrics
 from lapp_cli.evaluation.policy import default_command, run_spec
 from lapp_cli.io import check_writable
-from lapp_cli.spec.errors import SpecError, error_line
+from lapp_cli.spec.errors import SpecError, error_line, note_line
 from lapp_cli.training.rundir import RunDir
 
 if TYPE_CHECKING:
@@ -38,6 +38,16 @@ def _command_used(spec: TaskSpec, command: float | None) -> float | None:
 
 def _short(run: RunDir) -> str:
     return f"{run.path.parent.name}/{run.path.name}"
+
+
+def _checkpoint(run: RunDir, which: str | int) -> int:
+    """The checkpoint to load, chosen once (a training run may publish a newer one meanwhile) and as a
+    resume chooses it: for ``latest`` the newest complete one, with one line on stderr when a damaged newer
+    one was skipped or the ``latest`` pointer is off.  Returns its number, which names it from then on."""
+    path, note = run.select_checkpoint(which)
+    if note:
+        note_line(f"{run.path}: {note}")
+    return int(path.name)
 
 
 # --- eval / compare -------------------------------------------------------------------------------
@@ -65,14 +75,14 @@ def evaluate(run: RunDir, spec: TaskSpec, names: Sequence[str], checkpoint: str 
 
 
 def _prepare(run_arg: str | Path, metric: str | Sequence[str], checkpoint: str | int, episodes: int,
-             overrides: Sequence[str]) -> tuple[RunDir, TaskSpec, list[str]]:
+             overrides: Sequence[str]) -> tuple[RunDir, TaskSpec, list[str], int]:
     run = RunDir.find(run_arg)
     spec = run_spec(run, overrides)
     names = eval_metrics.resolve(metric, spec)
-    run.checkpoint(checkpoint)  # fails now, with the checkpoints there are, rather than after loading torch
     if episodes < 1:
         raise SpecError(None, "--episodes", f"must be at least 1, not {episodes}")
-    return run, spec, names
+    number = _checkpoint(run, checkpoint)  # fails now, with the checkpoints there are, before torch loads
+    return run, spec, names, number
 
 
 def _fmt(x: float) -> str:
@@ -82,8 +92,8 @@ def _fmt(x: float) -> str:
 def run_eval(run: str | Path, metric: str | Sequence[str], console: Console, checkpoint: str | int = "latest",
              episodes: int = 10, command: float | None = None, json_out: bool = False, randomize: bool = False,
              overrides: Sequence[str] = ()) -> int:
-    rundir, spec, names = _prepare(run, metric, checkpoint, episodes, overrides)
-    result = evaluate(rundir, spec, names, checkpoint, episodes, command, randomize)
+    rundir, spec, names, number = _prepare(run, metric, checkpoint, episodes, overrides)
+    result = evaluate(rundir, spec, names, number, episodes, command, randomize)
     if json_out:
         console.file.write(json.dumps(result) + "\n")
         console.file.flush()
@@ -121,10 +131,10 @@ def run_compare(runs: Sequence[str | Path], metric: str | Sequence[str], console
         raise SpecError(None, "RUN", "give at least one run directory")
     prepared = [_prepare(r, metric, checkpoint, episodes, ()) for r in runs]  # every run checked first
     results = []
-    for rundir, spec, names in prepared:
+    for rundir, spec, names, number in prepared:
         if not json_out:
             console.print(f"evaluating {rundir.path} ...", style="dim", markup=False)
-        results.append(evaluate(rundir, spec, names, checkpoint, episodes, command, randomize))
+        results.append(evaluate(rundir, spec, names, number, episodes, command, randomize))
     if json_out:
         console.file.write(json.dumps({"metric": metric if isinstance(metric, str) else ",".join(metric),
                                        "runs": results}) + "\n")
@@ -137,10 +147,10 @@ def run_compare(runs: Sequence[str | Path], metric: str | Sequence[str], console
     for r in results:
         labels += [k for k in r["metrics"] if k not in labels]
     table = Table()
-    table.add_column("run", no_wrap=True, min_width=max(len(_short(r)) for r, _, _ in prepared))
+    table.add_column("run", no_wrap=True, min_width=max(len(_short(r)) for r, *_ in prepared))
     for name in ("task", "checkpoint", "command", *labels):
         table.add_column(name, no_wrap=True)
-    for (rundir, _, _), r in zip(prepared, results, strict=True):
+    for (rundir, *_), r in zip(prepared, results, strict=True):
         cells = []
         for label in labels:
             s = r["metrics"].get(label)
@@ -169,9 +179,9 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
         raise SpecError(None, "--width/--height", f"frame size {width}x{height} is outside 16..4096")
     rundir = RunDir.find(run)
     spec = run_spec(rundir, overrides)
-    ckpt = rundir.checkpoint(checkpoint)
+    checkpoint = _checkpoint(rundir, checkpoint)
     if video is None and frames is None:
-        video = rundir.path / "videos" / f"{ckpt.name}.mp4"
+        video = rundir.path / "videos" / f"{checkpoint:06d}.mp4"
     if frames is not None:  # before loading the policy and rendering: not after a minute of frames
         check_writable(frames, "--frames", directory=True)
     else:
@@ -237,7 +247,7 @@ def run_plot(run: str | Path, console: Console, out: Path | None = None, checkpo
     spec = run_spec(rundir, overrides)
     has_checkpoint = bool(rundir.checkpoint_folders())
     if has_checkpoint or str(checkpoint) != "latest":
-        rundir.checkpoint(checkpoint)  # damaged checkpoints are named here, not reported as "none yet"
+        checkpoint = _checkpoint(rundir, checkpoint)  # damaged ones are named here, not reported as "none yet"
     out = rundir.path / "plots" if out is None else out
     check_writable(out, "--out", directory=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -292,8 +302,8 @@ def run_export(run: str | Path, fmt: str, console: Console, out: Path | None = N
         raise SpecError(None, "--format", f"unknown format {fmt!r}; choose onnx or torchscript")
     rundir = RunDir.find(run)
     spec = run_spec(rundir)
-    ckpt = rundir.checkpoint(checkpoint)
-    out = rundir.path / "export" / f"policy_{ckpt.name}{SUFFIX[fmt]}" if out is None else out
+    checkpoint = _checkpoint(rundir, checkpoint)
+    out = rundir.path / "export" / f"policy_{checkpoint:06d}{SUFFIX[fmt]}" if out is None else out
     if out.suffix == ".json":
         raise SpecError(None, "--out", "the model file cannot end in .json (the description goes there)")
     check_writable(out, "--out")

@@ -1,8 +1,10 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+
+OVERRIDES = "--set"  # the layer name of ``--set KEY=VALUE`` overrides in errors (spec.loader)
 
 # Control characters (a key written "a\nb" in TOML, a stray byte) would break the one-line-per-problem rule.
 _CONTROL = re.compile(r"[\x00-\x08\x0a-\x1f\x7f]")
@@ -42,6 +44,17 @@ class SpecError(Exception):
     def lines(self) -> list[str]:
         return [str(p) for p in self.problems]
 
+    def naming_flags(self, flags: Mapping[str, str]) -> SpecError:
+        """This error with every problem about a key that a command-line flag set (``flags``: dotted key ->
+        flag, e.g. ``{"sim.num_envs": "--num-envs"}``) put on that flag instead of on ``--set`` or on nothing:
+        the user typed the flag, not the key.  ``flags`` holds only the keys whose final value a flag gave
+        (a later ``--set`` of the same key wins, and is then blamed itself)."""
+        renamed = [SpecError(flags[p.key], p.key, p.message) if p.key in flags and p.file in (None, OVERRIDES)
+                   else p for p in self.problems]
+        if all(new is old for new, old in zip(renamed, self.problems, strict=True)):
+            return self
+        return SpecError.many(renamed)
+
 
 def error_line(message: str, console: object | None = None) -> None:
     """Print ``error: message`` as plain text (never rich markup: messages hold paths such as "runs[/b]"),
@@ -51,3 +64,12 @@ def error_line(message: str, console: object | None = None) -> None:
 
     out = console if isinstance(console, Console) else Console(stderr=True, highlight=False)
     out.print(Text("error", style="red") + Text(f": {message}"), soft_wrap=True)
+
+
+def note_line(message: str) -> None:
+    """Print ``note: message`` as plain text on stderr: what a command chose for the user and why (stdout
+    stays the command's output, e.g. ``--json``)."""
+    from rich.console import Console
+    from rich.text import Text
+
+    Console(stderr=True, highlight=False).print(Text("note", style="yellow") + Text(f": {message}"), soft_wrap=True)

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel, ValidationError
 
 from lapp_cli.registry import close_match
-from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.errors import OVERRIDES, SpecError
 from lapp_cli.spec.models import EXAMPLES, NAMED_TABLES, TABLE_KEYS, TERMINATION_READS, LlmSpec, TaskSpec, table_entries
 from lapp_cli.spec.secrets import is_secret_key, looks_secret, redact, shown_value
 
@@ -33,7 +33,6 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 BUILTIN_BACKENDS = ("mujoco", "pybullet", "warp")
-OVERRIDES = "--set"
 Loc = tuple[Any, ...]
 
 

@@ -58,7 +58,11 @@ class RunDir:
                                 "folder of runs (e.g. runs), or continue that run with --resume")
         stamp = time.strftime("%Y%m%d-%H%M%S")
         base = root / task
-        base.mkdir(parents=True, exist_ok=True)
+        try:
+            base.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # what check_writable cannot foresee (a read-only mount, /proc)
+            raise SpecError(root, "train.run_dir", f"cannot create {base} ({exc.strerror or type(exc).__name__})"
+                            ) from None
         n = 0
         while True:  # exist_ok=False: a folder made by someone else in the meantime is never reused
             path = base / (f"{stamp}_{seed}" if n == 0 else f"{stamp}-{n}_{seed}")
@@ -77,13 +81,24 @@ class RunDir:
         """A run folder by path, or ``latest``: the newest run under ``root`` (for ``task`` if given)."""
         if str(run) != "latest":
             path = Path(run)
+            try:
+                exists, folder = path.exists(), path.is_dir()
+            except (OSError, ValueError):  # a name the OS rejects
+                exists = folder = False
+            if not exists:
+                raise SpecError(path, None, "does not exist; expected a run folder (runs/<task>/<stamp>_<seed>) "
+                                "or 'latest'")
+            if not folder:
+                raise SpecError(path, None, "is a file; expected a run folder (runs/<task>/<stamp>_<seed>)")
             if not (path / "spec.toml").is_file():
                 raise SpecError(path, None, "not a run directory (no spec.toml)")
             return cls(path)
         pattern = f"{task}/*/spec.toml" if task else "*/*/spec.toml"
         runs = sorted(Path(root).glob(pattern), key=lambda p: p.stat().st_mtime)
         if not runs:
-            raise SpecError(root, None, "no runs found to resume" + (f" for task {task!r}" if task else ""))
+            of = f" of task {task!r}" if task else ""
+            raise SpecError(None, None, f"no runs{of} under {Path(root)}/ yet; train one first, e.g. "
+                            f"lapp train {task or 'plane'}")
         return cls(runs[-1].parent)
 
     @property
@@ -111,21 +126,27 @@ class RunDir:
 
     def incomplete_reason(self, folder: Path) -> str | None:
         """Why checkpoint ``folder`` cannot be used, or None when it is complete."""
+        problem = self._incomplete_file(folder)
+        return None if problem is None else " ".join(problem)
+
+    @staticmethod
+    def _incomplete_file(folder: Path) -> tuple[str, str] | None:
+        """The file that makes checkpoint ``folder`` unusable and what is wrong with it, or None."""
         try:
             meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
         except FileNotFoundError:
-            return "meta.json is missing"
+            return "meta.json", "is missing"
         except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-            return "meta.json is damaged"
+            return "meta.json", "is damaged"
         if not isinstance(meta, dict) or meta.get("iteration") != int(folder.name):
-            return "meta.json does not describe this checkpoint"
+            return "meta.json", "does not describe this checkpoint"
         files = meta.get("files", list(REQUIRED))
         if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
-            return "meta.json has no valid file list"
+            return "meta.json", "has no valid file list"
         for name in files:
             file = folder / name
             if ".." in Path(name).parts or not file.is_file() or file.stat().st_size == 0:
-                return f"{name} is missing or empty"
+                return name, "is missing or empty"
         return None
 
     def latest_checkpoint(self) -> Path | None:
@@ -153,20 +174,28 @@ class RunDir:
             named = None
         except (OSError, UnicodeDecodeError):
             named = "(unreadable)"
-        newer = [f"{name} ({why})" for name, why in reasons.items() if why is not None and name > chosen.name]
+        skipped_newer = [name for name, why in reasons.items() if why is not None and name > chosen.name]
+        newer = [f"{name} ({reasons[name]})" for name in skipped_newer]
         if named == chosen.name and not newer:
             return chosen, None
-        why = [] if named == chosen.name else ["'latest' is missing" if named is None
-                                               else f"'latest' names {named[:40]!r}"]
+        # a pointer to a skipped checkpoint is explained by that checkpoint's reason
+        why = [] if named == chosen.name or named in skipped_newer else [
+            "'latest' is missing" if named is None else f"'latest' names {named[:40]!r}"]
         why += [f"skipped {s}" for s in newer]
         return chosen, f"using checkpoint {chosen.name}, the newest complete one: " + "; ".join(why)
 
     def checkpoint(self, which: str | int = "latest") -> Path:
+        return self.select_checkpoint(which)[0]
+
+    def select_checkpoint(self, which: str | int = "latest") -> tuple[Path, str | None]:
+        """The checkpoint ``which`` names and, for ``latest``, why it is not simply the newest folder (what
+        ``resume_point`` says, the same choice a resume makes: damaged newer ones skipped).  A number names
+        one checkpoint: an incomplete one is refused, naming its bad file."""
         if str(which) == "latest":
-            found = self.resume_point()[0]  # strict: damaged checkpoints are named
+            found, note = self.resume_point()  # strict: damaged checkpoints are named
             if found is None:
                 raise SpecError(self.path, None, "run has no checkpoint yet")
-            return found
+            return found, note
         try:
             number = int(which)
         except ValueError:
@@ -176,10 +205,13 @@ class RunDir:
         if not path.is_dir():
             have = ", ".join(str(int(p.name)) for p in self.checkpoint_folders()) or "none"
             raise SpecError(self.path, "--checkpoint", f"no checkpoint {which} (have: {have})")
-        reason = self.incomplete_reason(path)
-        if reason is not None:
-            raise SpecError(path, None, f"incomplete checkpoint: {reason}")
-        return path
+        problem = self._incomplete_file(path)
+        if problem is not None:
+            newest = self.latest_checkpoint()
+            other = f"; the newest complete one is {int(newest.name)}" if newest is not None else ""
+            raise SpecError(path / problem[0], None, f"checkpoint {number} is incomplete: {' '.join(problem)}"
+                            f"{other}")
+        return path, None
 
     # ------------------------------------------------------------------ writing checkpoints
     def clean_temporary(self) -> list[Path]:
