@@ -12,7 +12,7 @@ import pytest
 
 from lapp_cli.labels import LabellerError, make_labeller
 from lapp_cli.labels.cost import prompt_estimate
-from lapp_cli.labels.llm import BudgetExceeded, LitellmLabeller, retry_after_seconds
+from lapp_cli.labels.llm import LitellmLabeller, retry_after_seconds
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import count_tokens
@@ -199,9 +199,9 @@ def _budget_cap_holds(spec: TaskSpec, server: LoopbackServer, pairs: PairSet, ca
 
     stop = spec.model_copy(deep=True)
     stop.llm = stop.llm.model_copy(update={"on_budget": "stop", "cache": spec.llm.cache + "-stop"})
-    with pytest.raises(BudgetExceeded) as info:
-        make_labeller(stop).label(pairs)
-    assert int((~np.isnan(info.value.batch.label)).sum()) == 10 and "stopping" in str(info.value)
+    stopped = make_labeller(stop).label(pairs)  # the caller stops (lapp label exits 3, lapp train checkpoints)
+    assert stopped.budget_hit and int((~np.isnan(stopped.label)).sum()) == 10
+    assert "stopping" in stopped.notes[-1]
 
     spec.llm = spec.llm.model_copy(update={"max_cost_usd": 5.0})
     before = len(server.requests)

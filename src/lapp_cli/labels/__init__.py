@@ -65,10 +65,11 @@ def make_labeller(spec: TaskSpec, spent_usd: float = 0.0) -> Labeller:
     if found is not None:
         entry, arg = found
         return entry.fn(spec, arg)
-    from lapp_cli.labels.llm import LitellmLabeller
+    from lapp_cli.labels.llm import LitellmLabeller, read_api_key
     from lapp_cli.spec.secrets import check_sendable
 
     check_sendable(spec)  # a resumed run's api_base lost its credentials to redaction: ask, never send it
+    read_api_key(spec.llm)  # a missing key is known before the cache folder is made or a pair is rendered
     return LitellmLabeller(spec, spent_usd=spent_usd)
 
 

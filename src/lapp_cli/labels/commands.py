@@ -75,6 +75,16 @@ def labelling_schedule(spec: TaskSpec) -> int:
     return planned_pairs(spec.preference, spec.train.iterations)
 
 
+def labelling_rounds(spec: TaskSpec) -> list[int]:
+    """Pairs of each labelling of a run, in order: the initial set, then one entry per relabel round (the
+    schedule ``labelling_schedule`` sums)."""
+    from lapp_cli.predictor.queries import decayed
+
+    pref = spec.preference
+    return [pref.initial_pairs] + [pref.relabel_interval * decayed(pref, r)
+                                   for r in range(spec.train.iterations // pref.relabel_interval)]
+
+
 def schedule_text(spec: TaskSpec, run_pairs: int, run_prompts: int) -> str:
     """The dry run's line on the run's questions: how many, chosen how."""
     pref, q = spec.preference, spec.preference.queries
@@ -116,7 +126,8 @@ def estimate_bill(spec: TaskSpec, pairs: PairSet) -> dict[str, Any]:
     expected = pricing.cost(calls * tokens, samples * reply_tokens)
     worst = pricing.estimate(tokens, samples, max_tokens, use_n)
     run_pairs = labelling_schedule(spec)
-    run_prompts = math.ceil(run_pairs / k)
+    round_prompts = [math.ceil(n / k) for n in labelling_rounds(spec)]  # each labelling fills its last prompt
+    run_prompts = sum(round_prompts)
     # every prompt repeats the system message: a provider's prompt cache bills it at the cached-input price
     # after the first call, but only for a prefix of MIN_CACHED_PREFIX tokens or more
     cached_one = (pricing.cost(calls * tokens, samples * reply_tokens, cached_tokens=calls * system_tokens)
@@ -129,9 +140,71 @@ def estimate_bill(spec: TaskSpec, pairs: PairSet) -> dict[str, Any]:
             "max_tokens": max_tokens, "prices": pricing.source, "cached_input_price": pricing.cached_input,
             "prefix_cacheable": system_tokens >= MIN_CACHED_PREFIX, "prompt_cost_expected": expected,
             "prompt_cost_max": worst, "run_pairs": run_pairs, "run_prompts": run_prompts,
+            "round_prompts": round_prompts,
             "run_cost_expected": None if expected is None else expected * run_prompts,
             "run_cost_max": None if worst is None else worst * run_prompts,
             "run_cost_cached_prefix": None if cached_one is None else cached_one * run_prompts}
+
+
+def cap_reached(spec: TaskSpec, bill: dict[str, Any]) -> tuple[int, int] | None:
+    """Where the budget cap stops a run of ``bill`` (from ``estimate_bill``) that pays the expected cost of
+    each prompt: (labelling, prompts of it sent), labelling 0 the initial set; None when the expected bill
+    fits the cap or is unknown.  A prompt is refused once what was spent plus its worst case is over the cap,
+    as ``Budget`` does."""
+    expected, worst, cap = bill["prompt_cost_expected"], bill["prompt_cost_max"], spec.llm.max_cost_usd
+    if expected is None or worst is None or bill["run_cost_expected"] <= cap:
+        return None
+    # prompt n goes out while n expected costs spent plus its own worst case fit; the expected bill is over
+    # the cap, so some prompt of the schedule is refused
+    sent = 0 if worst > cap else min(math.floor((cap - worst) / expected) + 1, bill["run_prompts"] - 1)
+    before = 0
+    for labelling, prompts in enumerate(bill["round_prompts"]):
+        if sent < before + prompts:
+            return labelling, sent - before
+        before += prompts
+    raise AssertionError("unreachable: fewer prompts are sent than the schedule has")
+
+
+def cap_text(spec: TaskSpec, bill: dict[str, Any]) -> str | None:
+    """In words, what the cap does to a run of ``bill`` whose expected cost is over it: where labelling
+    stops and what ``llm.on_budget`` does then; None when it fits (or the cost is unknown)."""
+    reached = cap_reached(spec, bill)
+    if reached is None:
+        return None
+    labelling, sent = reached
+    rounds, prompts = len(bill["round_prompts"]) - 1, bill["round_prompts"][labelling]
+    if labelling == 0 and sent == 0:
+        stops = "no prompt fits under it, so the initial labelling sends nothing and the run has no labels to fit"
+    else:
+        where = ("the initial labelling" if labelling == 0 else
+                 f"round {labelling} of {rounds} (at iteration {labelling * spec.preference.relabel_interval}"
+                 f" of {spec.train.iterations})")
+        if spec.llm.on_budget == "stop":
+            then = "the run writes a checkpoint and stops (llm.on_budget = 'stop')"
+        else:
+            then = (f"training goes on to iteration {spec.train.iterations} without new labels "
+                    "(llm.on_budget = 'continue')")
+        stops = f"labelling stops about {sent} of {prompts} prompts into {where}, then {then}"
+    need = math.ceil(bill["run_cost_max"] if bill["run_cost_max"] is not None else bill["run_cost_expected"])
+    return f"{stops}; llm.max_cost_usd = {need} covers the whole schedule even at most"
+
+
+def budget_warning(spec: TaskSpec) -> str | None:
+    """The line ``lapp train`` prints at start when the run's LLM labeller is expected to reach the budget
+    cap (``cap_text`` on the dry run's bill: a short random-policy rollout renders one prompt, nothing is
+    sent); None for a free labeller (scripted, replay), a fitting bill or a model without prices."""
+    from lapp_cli.labels.cost import Pricing
+
+    if not spec.preference.enabled or not is_llm(spec.llm.labeller):
+        return None
+    if not Pricing(spec.llm.labeller, spec.llm).known:  # no bill to compare: the labeller says so itself
+        return None
+    bill = estimate_bill(spec, rollout_pairs(spec, spec.prompt.pairs_per_prompt))
+    words = cap_text(spec, bill)
+    if words is None:
+        return None
+    return (f"expected LLM bill of the schedule {usd(bill['run_cost_expected'])} ({bill['model']}, "
+            f"{bill['run_prompts']} prompts) is over the cap llm.max_cost_usd = ${spec.llm.max_cost_usd:g}: {words}")
 
 
 def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console: Console) -> dict[str, Any]:
@@ -164,6 +237,7 @@ def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console:
     table.add_row("run schedule", schedule_text(spec, b["run_pairs"], b["run_prompts"]))
     table.add_row("cost of the run", f"{usd(b['run_cost_expected'])} expected, {usd(b['run_cost_max'])} at most; "
                   f"cap max_cost_usd = ${spec.llm.max_cost_usd:g}")
+    table.add_row("at the cap", Text(at_the_cap(spec, b)))
     if b["cached_input_price"] is not None:
         applies = ("the system message is cached" if b["prefix_cacheable"] else
                    f"no saving: the system message is under the {MIN_CACHED_PREFIX}-token minimum a cache needs")
@@ -171,6 +245,18 @@ def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console:
                       f"${b['cached_input_price'] * 1e6:g}/M tokens; {applies})")
     console.print(table)
     return b
+
+
+def at_the_cap(spec: TaskSpec, bill: dict[str, Any]) -> str:
+    """The dry run's words on the budget cap: what happens when the run reaches it, or that it fits."""
+    words = cap_text(spec, bill)
+    if bill["run_cost_expected"] is None:
+        words = "cannot be checked: the cost is unknown"
+    elif words is None:
+        worst = bill["run_cost_max"]
+        words = ("the whole schedule fits, even at most" if worst is not None and worst <= spec.llm.max_cost_usd
+                 else "the expected bill fits; replies that all ran to max_tokens would reach the cap first")
+    return words if is_llm(spec.llm.labeller) else f"with an LLM labeller at these prices: {words}"
 
 
 def print_summary(batch: LabelBatch, console: Console) -> None:
@@ -239,7 +325,6 @@ def run_label(spec: TaskSpec, segments_path: str | Path, out_path: str | Path, c
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.text import Text
 
-    from lapp_cli.labels.llm import BudgetExceeded
     from lapp_cli.spec.errors import SpecError
 
     out_path = check_writable(out_path, "--out")  # before anything is paid for
@@ -253,10 +338,7 @@ def run_label(spec: TaskSpec, segments_path: str | Path, out_path: str | Path, c
                   TextColumn(unit), TimeElapsedColumn(), console=console, transient=False) as progress:
         task = progress.add_task("label", total=None)
         context = LabelContext(progress=lambda done, total: progress.update(task, completed=done, total=total))
-        try:
-            batch = labeller.label(pairs, context)
-        except BudgetExceeded as exc:
-            batch = exc.batch
+        batch = labeller.label(pairs, context)
     print_summary(batch, console)
     if batch.usable == 0:
         raise LabellingFailed(f"{failure_reason(batch)}; nothing written to {out_path}")

@@ -10,11 +10,14 @@
   never requested again.
 - Cost from the usage of each call (``labels.cost``); ``max_cost_usd`` is checked before each request
   (a request that fits only once others in flight settle waits for them; the cap ends labelling only
-  when spent + its estimate exceeds it).
+  when spent + its estimate exceeds it).  A batch cut short by the cap has ``budget_hit`` set; what
+  follows (``llm.on_budget``) is the caller's to do.
 - A request that fails for good is counted by type and HTTP status, with how many attempts it made;
   401/402/403/404 raise ``LabellerError`` (naming the setting to fix, never the key).
 - The API key is read from the environment variable ``llm.api_key_env`` (or the provider's default
   variable, read by litellm) and only ever handed to litellm: it is not cached, logged or stored.
+  Whether it is there is checked before any work (``read_api_key``): without ``api_key_env``, litellm
+  names the variables the provider reads (``missing_key_variables``).
 """
 
 from __future__ import annotations
@@ -51,24 +54,60 @@ RETRY_STATUS = {408, 409, 429}
 FATAL_STATUS = {401, 402, 403, 404}
 
 
-class BudgetExceeded(RuntimeError):
-    """Raised with ``on_budget = "stop"``; ``batch`` holds the labels obtained before the cap."""
-
-    def __init__(self, message: str, batch: LabelBatch) -> None:
-        super().__init__(message)
-        self.batch = batch
-
-
 def read_api_key(llm: LlmSpec) -> str | None:
     """The key from the variable ``llm.api_key_env`` names (None: litellm reads the provider's default
-    variable, e.g. OPENAI_API_KEY); LabellerError when that variable is unset."""
+    variable, e.g. OPENAI_API_KEY); LabellerError when that variable is unset or empty, or, without
+    ``api_key_env``, when the provider's own key variable is unset (nothing could be sent)."""
     name = llm.api_key_env
     if name is None:
+        missing = missing_key_variables(llm)
+        if missing:
+            raise LabellerError(f"{llm.labeller} reads its API key from {' or '.join(missing)}, which is not set"
+                                f"{_LOCAL_NOTE if _is_local(llm.api_base) else ''}: export it, or set "
+                                "llm.api_key_env to the name of the variable that holds the key", "llm.labeller")
         return None
     key = os.environ.get(name)
     if not key:
         raise LabellerError(f"environment variable {name} (llm.api_key_env) is not set", "llm.api_key_env")
     return key
+
+
+# litellm's openai provider sends nothing without a key, even to a server on this machine that checks none
+_LOCAL_NOTE = " (litellm wants one even for a local server: any value does if the server checks none)"
+
+
+def missing_key_variables(llm: LlmSpec) -> list[str]:
+    """The variables litellm would read the labeller's API key from, when none of them is set: those it
+    reports missing that an ``api_key`` would stand in for (litellm's own list per provider; other missing
+    settings such as a project or region have other sources and are not checked).  A key, base URL or API
+    version passed in ``llm.api_base`` / ``llm.extra`` counts as given."""
+    extra = llm.extra
+    if extra.get("api_key"):
+        return []
+    given = {"api_base": llm.api_base or _text(extra.get("api_base")), "api_version": _text(extra.get("api_version"))}
+    litellm = import_litellm()
+    try:
+        missing = litellm.validate_environment(model=llm.labeller, **given)["missing_keys"]
+        if not missing:
+            return []
+        with_key = set(litellm.validate_environment(model=llm.labeller, api_key="given", **given)["missing_keys"])
+    except Exception:  # a model string litellm cannot place: nothing to check here (the request will say)
+        return []
+    return [name for name in missing if name not in with_key]
+
+
+def _text(value: object) -> str | None:
+    return value if isinstance(value, str) and value else None
+
+
+def _is_local(url: str | None) -> bool:
+    from urllib.parse import urlsplit
+
+    try:
+        host = urlsplit(url).hostname if url else None
+    except ValueError:
+        return False
+    return host in ("localhost", "::1") or (host or "").startswith("127.")
 
 
 class _Refused(Exception):
@@ -213,10 +252,9 @@ class LitellmLabeller:
         else:  # called from inside an event loop (e.g. a notebook): run on a private loop in a thread
             with concurrent.futures.ThreadPoolExecutor(1) as pool:
                 results, stats = pool.submit(asyncio.run, coro).result()
-        batch = self._collect(pairs, prompts, results, stats)
-        if batch.budget_hit and self.llm.on_budget == "stop":
-            raise BudgetExceeded(batch.notes[-1], batch)
-        return batch
+        # a cap reached sets batch.budget_hit: the caller applies llm.on_budget (lapp label exits 3, lapp train
+        # checkpoints and stops) with the labels obtained before it in hand
+        return self._collect(pairs, prompts, results, stats)
 
     # --- async core ----------------------------------------------------------------------------
 
