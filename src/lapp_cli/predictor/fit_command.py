@@ -63,8 +63,8 @@ def run_fit(task_spec: TaskSpec, labels_path: str | Path, out_dir: str | Path | 
         bars = [progress.add_task(f"member {i}", total=pref.n_max, losses="")
                 for i in range(pref.ensemble_size)]
 
-        def on_epoch(member: int, epoch: int, train: float, val: float, stopped: bool) -> None:
-            note = f"train {train:.3f} val {val:.3f}" + (" stopped" if stopped else "")
+        def on_epoch(member: int, epoch: int, train: float, val: float, acc: float, stopped: bool) -> None:
+            note = f"train {train:.3f} val {val:.3f} val acc {acc:.3f}" + (" stopped" if stopped else "")
             progress.update(bars[member], completed=epoch, losses=note)
             if stopped:
                 progress.update(bars[member], total=epoch)

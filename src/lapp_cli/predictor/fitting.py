@@ -40,8 +40,8 @@ if TYPE_CHECKING:
     from lapp_cli.spec.models import ObservationSpec, PreferenceSpec, StateSpec
     from lapp_cli.state import StateVar
 
-# on_epoch(member, epoch, train_loss, val_loss, stopped)
-EpochCallback = Callable[[int, int, float, float, bool], None]
+# on_epoch(member, epoch, train_loss, val_loss, val_accuracy, stopped); val_accuracy is NaN without a strict pair
+EpochCallback = Callable[[int, int, float, float, float, bool], None]
 
 
 def net_config(spec: PreferenceSpec, input_dim: int) -> NetConfig:
@@ -147,7 +147,7 @@ def _train_group(ids: list[int], cfg: NetConfig, spec: PreferenceSpec, data: dic
             early = should_stop(epoch, train[row], val[row], spec.n_min, spec.alpha)
             stopped = early or epoch == spec.n_max
             if on_epoch is not None:
-                on_epoch(i, epoch, train[row], val[row], stopped)
+                on_epoch(i, epoch, train[row], val[row], acc[row], stopped)
             if stopped:
                 weights = {k: v[row].detach().clone() for k, v in opt.params.items()}
                 done[i] = (weights, MemberReport(i, epoch, early, train[row], val[row], acc[row],
