@@ -40,6 +40,7 @@ ADDED_LATER = {("task", "profile"): "lapp", ("prompt", "criteria"): "staged", ("
                ("preference", "attention"): "banded", ("ppo", "scale_by_dt"): True,
                ("train", "init_from"): None,
                ("train", "init_critic"): False,
+               ("train", "logger"): "tensorboard", ("train", "wandb_project"): "lapp",
                ("sim", "contact"): models.ContactSpec().model_dump(mode="json"),
                ("preference", "queries"): models.QuerySpec().model_dump(mode="json"), ("sim", "warp_device"): "auto",
                ("sim", "warp_graph"): True, ("preference", "reward_offset"): "fit",
@@ -67,6 +68,10 @@ JUMP_FAMILY = ("jump", "backflip")
 YAW_WEIGHT = (0.5, 0.1)
 PLANE_REWARD = ("plane", "bounding", "cadence_high", "cadence_low", "plane_transfer")
 PLANE_DESCRIPTION = "Go2 locomotion on a flat plane, tracking a forward velocity command in [0, 1.5] m/s"
+# Issue 41: each task's LLM budget cap covers its default schedule's bill at gpt-4o-mini prices (checked in
+# tests/test_llm_preflight.py); the manipulation tasks' short schedules fit the old $5.
+LLM_CAPS = {"plane": 10.0, "plane_transfer": 10.0, "jump": 10.0, "backflip": 30.0, "stairs": 30.0,
+            "bounding": 25.0, "cadence_high": 25.0, "cadence_low": 25.0, "obstacles": 25.0, "slope": 25.0, "wave": 25.0}
 
 
 def with_changed_defaults(rest: dict[str, typing.Any]) -> None:
@@ -128,6 +133,7 @@ def test_shipped_tasks_give_the_lists_of_the_old_files(name: str) -> None:
     init = old["rest"]["sim"]["init"]  # the snapshot's pose is by the joint groups the spec then required
     init["default_joint_pos"] = joint_pose(init["default_joint_pos"])
     with_changed_defaults(old["rest"])
+    old["rest"]["llm"]["max_cost_usd"] = LLM_CAPS.get(name, old["rest"]["llm"]["max_cost_usd"])
     if name in PLANE_REWARD:
         assert old["rest"]["reward"]["tracking_ang_vel"]["weight"] == YAW_WEIGHT[0]
         old["rest"]["reward"]["tracking_ang_vel"]["weight"] = YAW_WEIGHT[1]

@@ -251,7 +251,7 @@ class SimSpec(Strict):
     dt: float = Field(0.005, gt=0, le=0.05, description="physics time step, s")
     decimation: int = Field(4, ge=1, le=100, description="physics steps per policy step")
     episode_length_s: float = Field(20.0, gt=0, description="episode time limit, s")
-    seed: int = Field(0, description="seed of the simulator, PPO and the teacher")
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the simulator, PPO and the teacher")
     solver: SolverSpec = Field(default_factory=SolverSpec, description="physics solver")
     control: ControlSpec = Field(default_factory=ControlSpec, description="PD joint control")
     terrain: TerrainSpec = Field(default_factory=TerrainSpec, description="terrain")
@@ -564,6 +564,11 @@ class TrainSpec(Strict):
                                   "predictor, dataset, optimizer and iteration 0 (lapp train --init-from)")
     init_critic: bool = Field(False, description="with init_from: also copy the critic (false: a fresh "
                               "critic, since the source's values are for its own reward)")
+    logger: Literal["tensorboard", "wandb"] = Field(
+        "tensorboard", description="where the run's scalars go: TensorBoard files in events/, or those and a "
+        "Weights & Biases run through rsl_rl's W&B writer (pip install 'lapp-cli[wandb]'; WANDB_MODE, "
+        "WANDB_ENTITY, WANDB_API_KEY as wandb reads them)")
+    wandb_project: str = Field("lapp", min_length=1, description="with logger = 'wandb': the W&B project")
 
 
 class SuccessCondition(Strict):

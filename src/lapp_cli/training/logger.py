@@ -1,19 +1,31 @@
-"""The run logger: every TensorBoard scalar of a run, written from one info dict.
+"""The run logger: every scalar of a run, written from one info dict, to TensorBoard or W&B (``train.logger``).
 
 The loop hands over one dict per iteration (the one the live display also gets); its ``rounds`` are the
 relabel rounds applied since the last call (``PreferenceSchedule.take_rounds``), each plotted at its own
 iteration.  A dict with only ``rounds`` (the initial labels, a job collected after the last iteration) writes
 just those.  Before ``open`` (or after ``close``) nothing is written.
+
+``train.logger = "wandb"`` writes through rsl_rl's own ``WandbLogWriter``, built from the ``logger`` entry of
+rsl_rl's train_cfg as rsl_rl's ``Logger`` builds it; that writer keeps the TensorBoard files too.  W&B drops
+a value logged at a step older than its newest, so there a round applied iterations after its own (a
+background job) is plotted at the iteration whose dict brought it.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import os
+import types
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.models import TaskSpec
+
+WANDB_INSTALL = "pip install 'lapp-cli[wandb]'"
 LABEL_COUNTERS = ("errors", "ties", "dropped", "request_errors", "failed_prompts", "failed_rounds",
                   "failed_in_a_row", "usable")
 ENV_LOG_PREFIXES = ("/reward/", "/episode/", "/sim/")
@@ -30,31 +42,78 @@ def mean_env_logs(logs: Iterable[Mapping[str, Any]]) -> dict[str, float]:
     return {key: float(np.mean(values)) for key, values in merged.items()}
 
 
+def check_logger_ready(spec: TaskSpec) -> None:
+    """Before any rollout: the package ``train.logger`` needs is installed (looked up, not imported)."""
+    if spec.train.logger == "wandb" and importlib.util.find_spec("wandb") is None:
+        raise SpecError(getattr(spec, "_source", None), "train.logger",
+                        f"'wandb' needs the wandb package, which is not installed: {WANDB_INSTALL}")
+
+
 class RunLogger:
-    def __init__(self, events: Path) -> None:
-        self.events = events
+    def __init__(self, events: Path, spec: TaskSpec | None = None) -> None:
+        self.events, self.spec = events, spec
         self.writer: Any = None
+        self.monotonic = False  # the writer drops steps older than its newest (W&B)
+        self.newest = 0
 
     def open(self) -> None:
+        if self.spec is not None and self.spec.train.logger != "tensorboard":
+            self.writer, self.monotonic = self._service_writer(self.spec), True
+            return
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(log_dir=str(self.events), flush_secs=10)
 
+    def _service_writer(self, spec: TaskSpec) -> Any:
+        """rsl_rl's writer for ``train.logger`` (W&B), with the resolved spec (secrets redacted) as its config."""
+        check_logger_ready(spec)
+        import wandb
+        from rsl_rl.utils import resolve_class
+
+        from lapp_cli.spec.loader import resolved_dict
+        from lapp_cli.training.ppo_config import logger_config, rsl_rl_config
+
+        config = logger_config(spec.train)
+        run_folder = self.events.parent
+        if "WANDB_DIR" not in os.environ:  # W&B's files stay with the run's, not in the working folder
+            wandb.setup(settings=wandb.Settings(root_dir=str(run_folder)))
+        writer_class, kwargs = resolve_class(config)
+        try:
+            writer = writer_class(log_dir=str(self.events), **kwargs)
+        except wandb.Error as exc:  # no API key, no network, a project it may not write to
+            raise SpecError(None, "train.logger", f"W&B did not start a run: {exc} (or set WANDB_MODE=offline "
+                            "and `wandb sync` the run folder's wandb/ later)") from None
+        if wandb.run is not None:  # rsl_rl names the run after its log folder, events/ here
+            wandb.run.name = f"{run_folder.parent.name}/{run_folder.name}"
+        # rsl_rl reads env_cfg.to_dict(); the task spec is the env's config and more
+        writer.store_config(types.SimpleNamespace(to_dict=lambda: resolved_dict(spec)),
+                            {**rsl_rl_config(spec.ppo), "logger": config})
+        return writer
+
     def close(self) -> None:
         if self.writer is not None:
-            self.writer.close()
+            self.writer.close()  # the TensorBoard files
+            if self.monotonic:
+                self.writer.stop()  # rsl_rl's LogWriter: finish the W&B run
             self.writer = None
+
+    def _step(self, iteration: int) -> int:
+        step = max(iteration, self.newest) if self.monotonic else iteration
+        self.newest = max(self.newest, step)
+        return step
 
     def log(self, info: Mapping[str, Any]) -> None:
         if self.writer is None:
             return
+        if self.monotonic and "iteration" in info:  # this iteration's rounds go at it, at the earliest
+            self.newest = max(self.newest, info["iteration"])
         for round_info in info.get("rounds", ()):
             self._round(round_info)
         if "env_reward" in info:
             self._iteration(info)
 
     def _iteration(self, info: Mapping[str, Any]) -> None:
-        w, it = self.writer, info["iteration"]
+        w, it = self.writer, self._step(info["iteration"])
         w.add_scalar("reward/env_step_mean", info["env_reward"], it)
         if info["preference"]:
             w.add_scalar("reward/pref_step_mean", info["pref_reward"], it)
@@ -67,7 +126,7 @@ class RunLogger:
             w.add_scalar(key.lstrip("/"), value, it)
 
     def _round(self, info: Mapping[str, Any]) -> None:
-        w, it = self.writer, max(0, info["iteration"])
+        w, it = self.writer, self._step(max(0, info["iteration"]))
         if "val_accuracy" in info:  # a round that refit the predictor
             w.add_scalar("predictor/val_accuracy", info["val_accuracy"], it)
             w.add_scalar("predictor/train_loss", info["train_loss"], it)

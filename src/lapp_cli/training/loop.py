@@ -37,7 +37,7 @@ from lapp_cli.spec.models import TaskSpec
 from lapp_cli.training.checkpoint import Checkpointer
 from lapp_cli.training.logger import RunLogger, mean_env_logs
 from lapp_cli.training.rundir import RunDir
-from lapp_cli.training.schedule import LabellingFailed, PreferenceSchedule, TrainingError
+from lapp_cli.training.schedule import LabellingFailed, PreferenceSchedule, RoundProgress, TrainingError
 
 __all__ = ["LabellingFailed", "Trainer", "TrainingError"]
 
@@ -46,7 +46,7 @@ class Trainer:
     """Owns the env, the PPO runner, the preference schedule, the run logger and the checkpointer of one run."""
 
     def __init__(self, spec: TaskSpec, run: RunDir, on_iteration: Callable[[dict[str, Any]], None] | None = None,
-                 log: Callable[[str], None] = print) -> None:
+                 log: Callable[[str], None] = print, progress: RoundProgress | None = None) -> None:
         from rsl_rl.runners import OnPolicyRunner
 
         from lapp_cli.env import TaskEnv, task_reads
@@ -75,10 +75,12 @@ class Trainer:
         self.vecenv = LappVecEnv(self.env, self.pref_listener, device=self.device)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl_rl prints both networks; we keep stdout ours
             self.runner = OnPolicyRunner(self.vecenv, rsl_rl_config(spec.ppo), log_dir=None, device=self.device)
-        self.schedule = PreferenceSchedule(spec, self.buffer, self.pref_listener, log)
-        self.logger = RunLogger(run.events)
+        self.schedule = PreferenceSchedule(spec, self.buffer, self.pref_listener, log, progress)
+        self.logger = RunLogger(run.events, spec)
         self.checkpointer = Checkpointer(spec, run)
         self.iteration = -1  # last completed PPO iteration
+        # (when the current iteration's span began, the schedule's waited seconds then): the ETA's timings
+        self._span = (time.perf_counter(), 0.0)
 
     # what the schedule keeps, under the names callers know
     totals = property(lambda self: self.schedule.totals)
@@ -125,12 +127,13 @@ class Trainer:
             # a policy that already walks would time every env out on one step, every episode, from here
             self.env.stagger_episodes(seed=spec.sim.seed + self.iteration + 1)
         schedule.make_labeller()
-        self.logger.open()
         stop = _StopFlag()
         failure: LabellingFailed | None = None
         try:
             try:
+                self.logger.open()  # in here: a W&B run that does not start still closes the env
                 schedule.start(self.vecenv, self.runner.alg.get_policy(), self.iteration)
+                self._span = (time.perf_counter(), schedule.waited)  # setup and the initial round are not iterations
                 while self.iteration + 1 < spec.train.iterations and not stop.requested:
                     self._one_iteration(self.iteration + 1)
                     if (self.iteration + 1) % spec.train.save_interval == 0:
@@ -191,6 +194,9 @@ class Trainer:
         self.iteration = it
         schedule.totals.env_steps += steps * self.env.num_envs
         schedule.after_iteration(it)
+        # an iteration's span runs from the end of the one before: the checkpoint written in between counts
+        (began, waited), now = self._span, time.perf_counter()
+        self._span = (now, schedule.waited)
         pref = torch.stack(pref_rewards) if pref_rewards else torch.zeros(1)
         t = schedule.totals
         info = {
@@ -205,6 +211,8 @@ class Trainer:
             "cost_usd": t.cost_usd, "cost_known": t.cost_known, "refits": t.refits,
             "relabel_running": schedule.inflight is not None, "next_relabel": schedule.next_relabel(it),
             "losses": losses, "env_log": mean_env_logs(logs), "rounds": schedule.take_rounds(),
+            "iteration_s": now - began, "relabel_wait_s": schedule.waited - waited,
+            "relabel_eta_s": schedule.expected_wait(it),
         }
         self.logger.log(info)
         if self.on_iteration is not None:

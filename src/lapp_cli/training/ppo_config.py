@@ -1,10 +1,11 @@
-"""Translate the task's ``[ppo]`` section into the train_cfg dictionary rsl_rl 5.x expects."""
+"""Translate the task's ``[ppo]`` section into the train_cfg dictionary rsl_rl 5.x expects, and
+``train.logger`` into that dictionary's ``logger`` entry."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from lapp_cli.spec.models import PpoSpec
+from lapp_cli.spec.models import PpoSpec, TrainSpec
 
 
 def rsl_rl_config(ppo: PpoSpec) -> dict[str, Any]:
@@ -41,3 +42,11 @@ def rsl_rl_config(ppo: PpoSpec) -> dict[str, Any]:
             "use_clipped_value_loss": True,
         },
     }
+
+
+def logger_config(train: TrainSpec) -> str | dict[str, Any]:
+    """rsl_rl's ``train_cfg["logger"]`` for ``train.logger``: the string ``"tensorboard"``, or the dict form
+    that names one of rsl_rl's writers and its arguments (the string ``"wandb"`` is deprecated there)."""
+    if train.logger == "wandb":
+        return {"class_name": "WandbLogWriter", "project_name": train.wandb_project}
+    return "tensorboard"

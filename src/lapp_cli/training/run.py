@@ -16,6 +16,7 @@ from lapp_cli.io import check_writable
 from lapp_cli.spec import SpecError, dumps_toml, find_file, load_task
 from lapp_cli.spec.errors import error_line
 from lapp_cli.spec.models import TaskSpec
+from lapp_cli.training.logger import check_logger_ready
 from lapp_cli.training.rundir import RunDir, read_meta
 
 
@@ -63,6 +64,16 @@ def check_labeller_ready(spec: TaskSpec) -> None:
         raise SpecError(getattr(spec, "_source", None), exc.key, str(exc)) from None
 
 
+def warn_over_budget(spec: TaskSpec, console: Console) -> None:
+    """One line at start when the LLM bill expected of the run's schedule is over llm.max_cost_usd: where
+    labelling stops and what llm.on_budget does then (a free labeller says nothing)."""
+    from lapp_cli.labels.commands import budget_warning
+
+    warning = budget_warning(spec)
+    if warning is not None:
+        _say(console, f"warning: {warning}")
+
+
 def resolve_init_source(spec: TaskSpec) -> str:
     """``train.init_from`` as the folder and checkpoint it names now (``latest`` moves on as the source trains),
     after checking that the source's networks fit this task (a SpecError names each difference) and that its
@@ -81,11 +92,13 @@ def run_training(task: str | None, overrides: list[str], resume: str | None, con
     if resume is not None:
         run, spec = _find_resumed(task, resume, overrides)
         check_labeller_ready(spec)
+        check_logger_ready(spec)
     else:
         if task is None:
             raise SpecError(None, "TASK", "give a task name or file, or --resume RUN")
         spec = load_task(resolve_task(task), overrides)
         check_labeller_ready(spec)
+        check_logger_ready(spec)
         if spec.train.init_from is not None:  # checked before a run folder exists; recorded resolved
             spec.train.init_from = resolve_init_source(spec)
         check_writable(spec.train.run_dir, "train.run_dir (--run-dir)", directory=True)
@@ -98,6 +111,7 @@ def run_training(task: str | None, overrides: list[str], resume: str | None, con
                 _say(console, f"removed {stale.name}, left by a save that was killed")
             if note:
                 _say(console, note)
+        warn_over_budget(spec, console)
         return _train(spec, run, checkpoint, console)
 
 
@@ -112,7 +126,7 @@ def _train(spec: TaskSpec, run: RunDir, checkpoint: Path | None, console: Consol
     start = 0 if checkpoint is None else int(read_meta(checkpoint)["iteration"])
     display = TrainDisplay(console, spec.task.name, start)
     with display:
-        trainer = Trainer(spec, run, on_iteration=display.update, log=display.log)
+        trainer = Trainer(spec, run, on_iteration=display.update, log=display.log, progress=display)
         try:
             final = trainer.train(resume_from=checkpoint)
         except KeyboardInterrupt:

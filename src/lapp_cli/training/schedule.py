@@ -6,6 +6,10 @@ that job runs in a worker thread (``inflight``) and its result is swapped in at 
 (``collect``); otherwise it runs inline.  ``apply`` books a result: counters, predictor swap, the round's
 scalars for the run logger, and the ``llm.on_failure`` rule for rounds without a usable label.
 
+A round's ``iteration`` is the 0-based index of the iteration it followed; the initial round is stored as -1
+(pair files, round scalars).  What the user reads is 1-based and names the initial round (``stage_title``).
+A ``RoundProgress`` (the live display) shows each labelling and each fit while it runs.
+
 Pair ids come from one counter, the segment buffer's: a pair keeps the id it was sampled with (the label
 cache, the replay labeller and resume key on it), and checkpoints carry the counter on.
 """
@@ -16,9 +20,10 @@ import concurrent.futures
 import dataclasses
 import time
 from collections.abc import Callable, Mapping
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
@@ -28,6 +33,7 @@ from lapp_cli.predictor.queries import QueryPlan, select_queries
 from lapp_cli.spec.models import TaskSpec
 
 if TYPE_CHECKING:
+    from lapp_cli.predictor.fitting import EpochCallback
     from lapp_cli.segments import SegmentBuffer
     from lapp_cli.training.preference import PreferenceListener
     from lapp_cli.training.vecenv import LappVecEnv
@@ -42,6 +48,30 @@ class LabellingFailed(TrainingError):
     writes a checkpoint first; ``checkpoint`` is where."""
 
     checkpoint: Path | None = None
+
+
+class RoundProgress(Protocol):
+    """Where a round shows its stages while they run (``TrainDisplay``).  Each stage is a context manager that
+    yields the callback to report to; ``foreground``: the loop waits for it (else a background job calls from
+    its worker thread)."""
+
+    def labelling(self, title: str, pairs: int, foreground: bool
+                  ) -> AbstractContextManager[Callable[[int, int], None]]: ...
+
+    def fitting(self, title: str, members: int, max_epochs: int, foreground: bool
+                ) -> AbstractContextManager[EpochCallback]: ...
+
+
+_TITLES = {"labels": ("initial labels", "labels after iteration {}"),
+           "fit": ("initial fit", "refit after iteration {}"),
+           "round": ("initial round", "relabel after iteration {}")}
+
+
+def stage_title(iteration: int, stage: str) -> str:
+    """What the user reads for ``stage`` ("labels", "fit", "round") of the round after 0-based ``iteration``:
+    the stored -1 is the initial round."""
+    initial, later = _TITLES[stage]
+    return initial if iteration < 0 else later.format(iteration + 1)
 
 
 @dataclass
@@ -137,14 +167,17 @@ def fifo(dataset: PairSet | None, new: PairSet, size: int) -> PairSet:
 
 
 def relabel_and_fit(labeller: Any, pairs: PairSet, dataset: PairSet | None, spec: TaskSpec, seed: int,
-                    iteration: int) -> RelabelResult:
+                    iteration: int, progress: RoundProgress | None = None, foreground: bool = True) -> RelabelResult:
     """Label ``pairs``, push them into the FIFO dataset, fit a fresh ensemble. Runs in a worker thread."""
     from lapp_cli.labels import LabelContext
     from lapp_cli.predictor import fit_pairs
     from lapp_cli.state import schema_for
 
     start = time.perf_counter()
-    batch = labeller.label(pairs, LabelContext(iteration=iteration))
+    watch = (nullcontext(None) if progress is None else
+             progress.labelling(stage_title(iteration, "labels"), len(pairs), foreground))
+    with watch as report:
+        batch = labeller.label(pairs, LabelContext(iteration=iteration, progress=report))
     labelled = batch.apply(pairs)
     new_dataset = fifo(dataset, labelled, spec.preference.dataset_size)
     mid = time.perf_counter()
@@ -157,8 +190,12 @@ def relabel_and_fit(labeller: Any, pairs: PairSet, dataset: PairSet | None, spec
                             f"preference predictor (labeller {batch.labeller}: {counts.request_errors} failed "
                             f"requests, {counts.errors} unreadable replies, {counts.failed_prompts} failed prompts"
                             + (f"; {'; '.join(batch.notes)}" if batch.notes else "") + ")")
-    model, report = fit_pairs(new_dataset, spec.preference, spec.state, spec.observation,
-                              schema_for(spec.sim.robot), seed=seed)
+    pref = spec.preference
+    watch = (nullcontext(None) if progress is None else
+             progress.fitting(stage_title(iteration, "fit"), pref.ensemble_size, pref.n_max, foreground))
+    with watch as on_epoch:
+        model, report = fit_pairs(new_dataset, pref, spec.state, spec.observation, schema_for(spec.sim.robot),
+                                  seed=seed, on_epoch=on_epoch)
     return RelabelResult(iteration, labelled, new_dataset, model, report, batch, mid - start,
                          time.perf_counter() - mid)
 
@@ -170,8 +207,8 @@ class PreferenceSchedule:
     nothing and only ``totals.env_steps`` counts."""
 
     def __init__(self, spec: TaskSpec, buffer: SegmentBuffer | None, listener: PreferenceListener | None,
-                 log: Callable[[str], None] = print) -> None:
-        self.spec, self.buffer, self.listener, self.log = spec, buffer, listener, log
+                 log: Callable[[str], None] = print, progress: RoundProgress | None = None) -> None:
+        self.spec, self.buffer, self.listener, self.log, self.progress = spec, buffer, listener, log, progress
         self.enabled = buffer is not None and listener is not None
         self.labeller: Any = None
         self.dataset: PairSet | None = None
@@ -184,6 +221,10 @@ class PreferenceSchedule:
         self.rounds: list[dict[str, Any]] = []  # applied rounds the run logger has not taken yet
         self.relabel_on_resume = False  # a checkpoint was written while a relabel job was running
         self._reid_pending = False  # an older checkpoint: its pending pairs get ids from its counter
+        # what the ETA needs: seconds the loop waited for rounds (inline rounds, background jobs it waited for)
+        self.waited = 0.0
+        self._background_waits, self._collected = 0.0, 0
+        self._label_rate = self._fit_rate = 0.0  # seconds per labelled pair, per dataset pair of a fit
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="lapp-relabel")
 
     # ------------------------------------------------------------------ the hooks of the loop
@@ -262,8 +303,8 @@ class PreferenceSchedule:
         self.buffer.next_pair_id = first  # nothing is labelled: no pair id is used
         _, spread = select_queries(candidates, 0, pref.queries, model.voters, self.buffer.rng)
         if self.queries.probe(pref.queries, spread):
-            self.log(f"queries: the ensemble disagrees again (spread {spread:.3f}) at iteration {it}: asking for "
-                     f"{self.queries.pairs_per_iteration(pref)} pairs per iteration")
+            self.log(f"queries: the ensemble disagrees again (spread {spread:.3f}) after iteration {it + 1}: "
+                     f"asking for {self.queries.pairs_per_iteration(pref)} pairs per iteration")
 
     def finish(self) -> None:
         """After the last iteration: wait for a running job."""
@@ -276,6 +317,25 @@ class PreferenceSchedule:
         """Iterations until the next relabel round, after iteration ``it``."""
         interval = self.spec.preference.relabel_interval
         return interval - (it + 1) % interval if self.enabled else None
+
+    def expected_wait(self, it: int) -> float:
+        """Seconds the loop will still wait for relabel rounds after iteration ``it``, for the ETA.  An inline
+        round makes PPO wait while it labels and fits: the last round's seconds per pair, at the current pairs
+        per iteration and the growing dataset; a background job costs what the loop waited for the jobs so far."""
+        if not self.enabled:
+            return 0.0
+        pref = self.spec.preference
+        new = pref.relabel_interval * self.queries.pairs_per_iteration(pref)
+        rounds = self.spec.train.iterations // pref.relabel_interval - (it + 1) // pref.relabel_interval
+        if new == 0 or rounds <= 0:
+            return 0.0
+        if pref.background:
+            return rounds * self._background_waits / self._collected if self._collected else 0.0
+        size, total = len(self.dataset or []), 0.0
+        for _ in range(rounds):
+            size = min(pref.dataset_size, size + new)
+            total += self._label_rate * new + self._fit_rate * size
+        return total
 
     def take_rounds(self) -> list[dict[str, Any]]:
         rounds, self.rounds = self.rounds, []
@@ -303,7 +363,7 @@ class PreferenceSchedule:
                                     "preference.initial_pairs")
         self.totals.env_steps += rollout * steps * num_envs
         self.apply(relabel_and_fit(self.labeller, PairSet.concat(gathered), None, self.spec, self.spec.sim.seed,
-                                   -1))
+                                   -1, self.progress))
 
     def launch(self, iteration: int) -> None:
         pairs = PairSet.concat(self.pending)
@@ -311,10 +371,15 @@ class PreferenceSchedule:
         seed = self.spec.sim.seed + 1000 * (iteration + 1)
         if self.spec.preference.background:
             future = self._pool.submit(relabel_and_fit, self.labeller, pairs, self.dataset, self.spec, seed,
-                                       iteration)
+                                       iteration, self.progress, False)
             self.inflight = (future, pairs)
         else:
-            self.apply(relabel_and_fit(self.labeller, pairs, self.dataset, self.spec, seed, iteration))
+            started = time.perf_counter()
+            try:
+                self.apply(relabel_and_fit(self.labeller, pairs, self.dataset, self.spec, seed, iteration,
+                                           self.progress))
+            finally:
+                self.waited += time.perf_counter() - started
 
     def collect(self, wait: bool = False) -> None:
         if self.inflight is None:
@@ -322,7 +387,15 @@ class PreferenceSchedule:
         future, _ = self.inflight
         if wait or future.done():
             self.inflight = None
-            self.apply(future.result())
+            started = time.perf_counter()
+            try:
+                result = future.result()
+            finally:
+                waited = time.perf_counter() - started
+                self.waited += waited
+                self._background_waits += waited
+                self._collected += 1
+            self.apply(result)
 
     def apply(self, result: RelabelResult) -> None:
         assert self.listener is not None
@@ -332,7 +405,10 @@ class PreferenceSchedule:
         totals.failed_rounds += int(failed)
         totals.failed_in_a_row = totals.failed_in_a_row + 1 if failed else 0
         query_spread = self.queries.disagreement
+        if len(result.labelled):
+            self._label_rate = result.label_seconds / len(result.labelled)
         if not failed:
+            self._fit_rate = result.fit_seconds / max(1, len(result.dataset))
             self.dataset = result.dataset
             self.listener.set_model(result.model)
             totals.refits += 1
@@ -344,7 +420,7 @@ class PreferenceSchedule:
                    if failed else f"predictor val acc {result.report.val_accuracy:.3f}"
                    + ("" if self.spec.preference.reward_offset == "fit" else
                       f", r_p shifted by {-result.model.offset:+.4f} ({self.spec.preference.reward_offset})"))
-        self.log(f"labels at iteration {result.iteration}: {counts.pairs} pairs, {result.usable} usable, "
+        self.log(f"{stage_title(result.iteration, 'round')}: {counts.pairs} pairs, {result.usable} usable, "
                  f"{counts.dropped} dropped (0/1/2/3 = {counts.final}, ties {counts.ties}); "
                  f"{counts.request_errors} failed requests, {counts.failed_prompts} failed prompts, "
                  f"{counts.errors} unreadable replies; dataset {len(self.dataset or [])}; {outcome} "
@@ -362,6 +438,9 @@ class PreferenceSchedule:
                 raise LabellingFailed(f"{why}; stopping (llm.on_failure = 'stop')")
             self.log(f"warning: {why}; training goes on with the current predictor "
                      "(llm.on_failure = 'stop' would end the run here)")
+        if batch.budget_hit and self.spec.llm.on_budget == "stop":  # booked above: the checkpoint counts the spend
+            raise LabellingFailed(f"budget cap llm.max_cost_usd = ${self.spec.llm.max_cost_usd:g} reached; stopping "
+                                  "(llm.on_budget = 'stop'): raise llm.max_cost_usd to label on")
 
     def _end_query_round(self, val_accuracy: float) -> None:
         q, was_asking = self.spec.preference.queries, self.queries.asking
