@@ -1,29 +1,48 @@
 # `make train` and `make test` set up what is missing by themselves (a .venv with a CPU torch), idempotently.
+# `make train` installs lapp with its core dependencies only; `make test` adds the [dev] extras on top.
 VENV ?= .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.lapp-installed
+CORE_STAMP := $(VENV)/.lapp-core
+DEV_STAMP := $(VENV)/.lapp-dev
 # The CPU build of torch is installed first so nothing pulls a multi-GB CUDA build. GPU users: see README.
 TORCH ?= torch==2.13.0
 PYTHON ?= python3
+# Both cores for the suite; pytest prints the slowest tests at the end.
+PYTEST_ARGS ?= -n 2 --dist loadgroup --durations=15
 
-.PHONY: setup test wheel-check train lint bench clean-venv
+.PHONY: setup setup-dev test test-fast docs wheel-check train lint bench clean-venv
 
-$(STAMP): pyproject.toml
+$(CORE_STAMP): pyproject.toml
+	@echo "setup: a .venv with the CPU build of torch, then lapp and its core dependencies (pip install -e .)"
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e .
 	@$(PY) -c "import torch, sys; v = torch.__version__; print('torch', v); \
 	  sys.exit(0 if '$(TORCH)' != 'torch==2.13.0' or v.startswith('2.13.0') else 'torch was upgraded: ' + v)"
-	@touch $(STAMP)
+	@touch $(CORE_STAMP)
 
-setup: $(STAMP)
+$(DEV_STAMP): $(CORE_STAMP)
+	@echo "setup: the [dev] extras for the tests (pytest, xdist, ruff, Ray, MuJoCo Warp, gymnasium-robotics, onnxruntime, wandb)"
+	$(PY) -m pip install -q -e '.[dev]'
+	@$(PY) -c "import torch, sys; v = torch.__version__; \
+	  sys.exit(0 if '$(TORCH)' != 'torch==2.13.0' or v.startswith('2.13.0') else 'torch was upgraded: ' + v)"
+	@touch $(DEV_STAMP)
 
-test: setup
-	$(VENV)/bin/pytest -q
+setup: $(CORE_STAMP)
+
+setup-dev: $(DEV_STAMP)
+
+# The whole suite (unit, integration and e2e tiers): what CI runs.
+test: setup-dev
+	$(VENV)/bin/pytest -q $(PYTEST_ARGS)
+
+# The unit tier alone, for the edit loop.
+test-fast: setup-dev
+	$(VENV)/bin/pytest -q -n 2 -m unit
 
 # Build the wheel, install it in a clean temporary venv ($(TORCH) first) and run lapp from an empty folder.
-wheel-check: setup
+wheel-check: setup-dev
 	BUILD_PYTHON=$(PY) PYTHON=$(PYTHON) TORCH="$(TORCH)" bash .ci/wheel_check.sh
 
 # The plane task with the offline scripted teacher, at tasks/plane.toml's CPU-sized defaults: long enough to
@@ -40,10 +59,10 @@ train: setup
 docs: setup
 	$(PY) -m lapp_cli.sweep.docs_tables README.md $$(find docs -name '*.md' | sort)
 
-lint: setup
+lint: setup-dev
 	$(VENV)/bin/ruff check src backends tests benchmarks
 
-bench: setup
+bench: setup-dev
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean-venv:
