@@ -27,6 +27,7 @@ class InitSource:
     run: RunDir
     checkpoint: Path
     spec: TaskSpec  # the source run's own spec
+    note: str | None = None  # why ``latest`` is not simply the newest folder (a damaged one skipped)
 
     @property
     def recorded(self) -> str:
@@ -49,12 +50,12 @@ def find_source(value: str, root: str | Path = "runs") -> InitSource:
     run_text, which = split_source(value)
     try:
         run = RunDir.find(run_text, root=root)
-        checkpoint = run.checkpoint(which)
+        checkpoint, note = run.select_checkpoint(which)
         spec = load_task(run.spec_file, from_run=True)
     except SpecError as exc:
         where = ": ".join(part for part in (exc.file, exc.key) if part)
         raise SpecError(None, KEY, f"{value!r}: {where + ': ' if where else ''}{exc.message}") from None
-    return InitSource(run, checkpoint, spec)
+    return InitSource(run, checkpoint, spec, note)
 
 
 def _obs_layout(terms: list[ObsTerm], robot: str) -> list[tuple[str, int, float]]:

@@ -74,13 +74,15 @@ def warn_over_budget(spec: TaskSpec, console: Console) -> None:
         _say(console, f"warning: {warning}")
 
 
-def resolve_init_source(spec: TaskSpec) -> str:
+def resolve_init_source(spec: TaskSpec, console: Console | None = None) -> str:
     """``train.init_from`` as the folder and checkpoint it names now (``latest`` moves on as the source trains),
     after checking that the source's networks fit this task (a SpecError names each difference) and that its
-    policy file is readable."""
+    policy file is readable.  A damaged newest checkpoint of the source is skipped, and said on ``console``."""
     from lapp_cli.training.init_from import check_fits, check_readable, find_source
 
     source = find_source(str(spec.train.init_from), root=spec.train.run_dir)
+    if source.note and console is not None:
+        _say(console, f"note: {source.run.path}: {source.note}")
     check_fits(source, spec)
     check_readable(source, spec.train.init_critic)
     return source.recorded
@@ -100,7 +102,7 @@ def run_training(task: str | None, overrides: list[str], resume: str | None, con
         check_labeller_ready(spec)
         check_logger_ready(spec)
         if spec.train.init_from is not None:  # checked before a run folder exists; recorded resolved
-            spec.train.init_from = resolve_init_source(spec)
+            spec.train.init_from = resolve_init_source(spec, console)
         check_writable(spec.train.run_dir, "train.run_dir (--run-dir)", directory=True)
         run = _new_run(spec)
     with run.lock(log=lambda message: _say(console, message)):
