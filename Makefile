@@ -4,7 +4,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 CORE_STAMP := $(VENV)/.lapp-core
 DEV_STAMP := $(VENV)/.lapp-dev
-# The CPU build of torch is installed first so nothing pulls a multi-GB CUDA build. GPU users: see README.
+# The CPU build of torch is installed first so nothing pulls a multi-GB CUDA build. GPU users: README.md
+# (Install) and docs/gpu.md.
 TORCH ?= torch==2.13.0
 PYTHON ?= python3
 # Both cores for the suite; pytest prints the slowest tests at the end.
@@ -46,7 +47,7 @@ wheel-check: setup-dev
 	BUILD_PYTHON=$(PY) PYTHON=$(PYTHON) TORCH="$(TORCH)" bash .ci/wheel_check.sh
 
 # The plane task with the offline scripted teacher, at tasks/plane.toml's CPU-sized defaults: long enough to
-# reach the stepping criterion (README "Real runs"). Shorter: `make train TRAIN_ARGS="--iterations 40"`.
+# reach the stepping criterion (docs/experiments/plane.md). Shorter: `make train TRAIN_ARGS="--iterations 40"`.
 TRAIN_ARGS ?= --iterations 300
 TRAIN_SETS = --set train.save_interval=25  # a checkpoint to evaluate every 25 iterations
 

@@ -16,7 +16,7 @@ with small counts, labelled "cpu (correctness only: no GPU here)": those numbers
     .venv/bin/python benchmarks/bench_gpu.py                 # the one script to run on a GPU machine
     .venv/bin/python benchmarks/bench_gpu.py --envs 4096 --steps 200
 
-Goals on a GPU (README "GPU"): env >= 0.8x raw at 4096 envs; >= 200k policy steps/s end to end.
+Goals on a GPU (docs/gpu.md): env >= 0.8x raw at 4096 envs; >= 200k policy steps/s end to end.
 Ends with one JSON line.
 """
 

@@ -157,7 +157,7 @@ def main() -> None:
     print("* no saving: the system message is under the 1024 tokens a provider cache needs")
     best = min(min(r["run_cost_expected"], r["run_cost_cached_prefix"]) for r in rows)
     print(f"goal a setting <= $0.30 per {BILL_ITERATIONS} iterations -> {'met' if best <= 0.30 else 'NOT met'} "
-          f"(cheapest ${best:.2f}; its behaviour is measured by training runs, README 'Labelling budget')")
+          f"(cheapest ${best:.2f}; its behaviour is measured by training runs, docs/experiments/labelling-budget.md)")
     print(json.dumps({"benchmark": "labelling", "metrics": {
         "tokens_per_pair_compact": round(compact, 1), "tokens_per_pair_verbose": round(verbose, 1),
         "compact_over_verbose": round(ratio, 3), "label_100_pairs_s": round(with_n, 3),

@@ -276,7 +276,7 @@ def train(
     no_preference: Annotated[bool, typer.Option("--no-preference", help="PPO baseline: no labeller, no "
                                                 "predictor (preference.enabled = false).")] = False,
     paper: Annotated[bool, typer.Option("--paper", help="The paper's method exactly (task.profile = "
-                                        "\"paper\"; README: Fidelity); --set still wins.")] = False,
+                                        "\"paper\"; docs/fidelity.md); --set still wins.")] = False,
 ) -> None:
     """Train a policy: collect -> label -> fit -> PPO, with checkpoints you can --resume."""
     if resume is not None and init_from is not None:

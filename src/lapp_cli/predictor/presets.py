@@ -1,6 +1,6 @@
 """Named model sizes: PreferenceSpec overrides.  "paper" is the paper's network; "cpu" is sized so the
 ensemble's reward costs well under a third of a MuJoCo env step on a 2-core CPU (see
-``benchmarks/bench_predictor.py`` and the README table)."""
+``benchmarks/bench_predictor.py`` and its table in docs/benchmarks.md)."""
 
 from __future__ import annotations
 

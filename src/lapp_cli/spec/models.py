@@ -104,7 +104,7 @@ class TaskInfo(Strict):
     profile: Literal["lapp", "paper"] = Field(
         "lapp", description="'paper' sets every paper-exact choice over the task files (window attention, 8 "
         "heads, inline refit, adaptive-criteria prompts, the appendix's contact thresholds; `lapp train "
-        "--paper`); --set still wins; 'lapp' = the task files as they are (README: Fidelity)")
+        "--paper`); --set still wins; 'lapp' = the task files as they are (docs/fidelity.md)")
 
 
 class SolverSpec(Strict):
@@ -558,7 +558,7 @@ class TrainSpec(Strict):
     device: Literal["cpu", "cuda"] = Field("cpu", description="torch device of PPO and the predictor")
     torch_threads: int = Field(2, ge=1, description="threads torch uses for the PPO update and predictor fits "
                                "(rollouts run torch on one thread beside MuJoCo's); measure on your machine "
-                               "(README: Benchmarks)")
+                               "(docs/benchmarks.md)")
     init_from: str | None = Field(None, description="start the policy from another run's checkpoint: "
                                   "'RUN' (its newest) or 'RUN:CHECKPOINT' (iterations done); a fresh "
                                   "predictor, dataset, optimizer and iteration 0 (lapp train --init-from)")

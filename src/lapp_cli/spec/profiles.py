@@ -3,7 +3,7 @@
 A profile is a layer between the task files and ``--set``: it wins over what the task files say (the
 cadence task's 4 heads become the paper's 8), and ``--set`` still wins over it.  The resolved spec a run
 saves holds both the profile's name and every value it set, so a resumed or evaluated run is the same run.
-Each entry names the paper's section it comes from; the README's "Fidelity" table says why and what our
+Each entry names the paper's section it comes from; the table in docs/fidelity.md says why and what our
 default does instead.
 """
 
