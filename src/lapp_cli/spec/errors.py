@@ -49,8 +49,8 @@ class SpecError(Exception):
         flag, e.g. ``{"sim.num_envs": "--num-envs"}``) put on that flag instead of on ``--set`` or on nothing:
         the user typed the flag, not the key.  ``flags`` holds only the keys whose final value a flag gave
         (a later ``--set`` of the same key wins, and is then blamed itself)."""
-        renamed = [SpecError(flags[p.key], p.key, p.message) if p.key in flags and p.file in (None, OVERRIDES)
-                   else p for p in self.problems]
+        # the flag gave the key its final value, so a problem with that key is the flag's, wherever it was found
+        renamed = [SpecError(flags[p.key], p.key, p.message) if p.key in flags else p for p in self.problems]
         if all(new is old for new, old in zip(renamed, self.problems, strict=True)):
             return self
         return SpecError.many(renamed)

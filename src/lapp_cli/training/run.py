@@ -136,8 +136,8 @@ def _train(spec: TaskSpec, run: RunDir, checkpoint: Path | None, console: Consol
             return 130
         except LabellingFailed as exc:
             error_line(str(exc), console)
-            _say(console, f"checkpoint written: {exc.checkpoint}. Fix the labeller, then continue with: "
-                 f"lapp train --resume {run.path}")
+            _say(console, f"checkpoint written: {exc.checkpoint}. Once what the error says is fixed, continue "
+                 f"with: lapp train --resume {run.path}")
             return 1
         except (TrainingError, LabellerError) as exc:
             error_line(str(exc), console)

@@ -440,7 +440,8 @@ class PreferenceSchedule:
                      "(llm.on_failure = 'stop' would end the run here)")
         if batch.budget_hit and self.spec.llm.on_budget == "stop":  # booked above: the checkpoint counts the spend
             raise LabellingFailed(f"budget cap llm.max_cost_usd = ${self.spec.llm.max_cost_usd:g} reached; stopping "
-                                  "(llm.on_budget = 'stop'): raise llm.max_cost_usd to label on")
+                                  "(llm.on_budget = 'stop'): raise llm.max_cost_usd to label on "
+                                  "(--resume with --set llm.max_cost_usd=N)")
 
     def _end_query_round(self, val_accuracy: float) -> None:
         q, was_asking = self.spec.preference.queries, self.queries.asking
