@@ -17,7 +17,7 @@ fail() { echo "wheel check FAILED: $*" >&2; exit 1; }
 step "build the wheel from a clean copy of the sources (no stale build/ can leak in)"
 mkdir "$work/src" "$work/dist"
 tar --exclude=__pycache__ --exclude='*.pyc' --exclude='*.egg-info' -cf - \
-  pyproject.toml README.md src backends tasks prompts | tar -xf - -C "$work/src"
+  pyproject.toml README.md src backends tasks prompts zoo | tar -xf - -C "$work/src"
 # setuptools >= 70.1 in BUILD_PYTHON builds offline; without it pip fetches setuptools into an isolated env.
 isolation=()
 if "$BUILD_PYTHON" -c "import setuptools as s, sys; sys.exit(tuple(map(int, s.__version__.split('.')[:2])) < (70, 1))" \
@@ -34,7 +34,7 @@ import sys, zipfile
 from pathlib import Path
 names = zipfile.ZipFile(sys.argv[1]).namelist()
 tops = {n.split("/")[0] for n in names}
-bad = tops & {"backends", "tasks", "prompts", "src"}
+bad = tops & {"backends", "tasks", "prompts", "zoo", "src"}
 assert not bad, f"top-level folders that must not be installed: {sorted(bad)}"
 for folder, prefix, pattern in (("tasks", "lapp_cli/data/tasks", "*.toml"), ("prompts", "lapp_cli/data/prompts", "*.md")):
     missing = [p.name for p in Path(folder).glob(pattern) if f"{prefix}/{p.name}" not in names]
@@ -82,6 +82,10 @@ step "lapp tasks list"
 COLUMNS=400 "$lapp" tasks list | tee "$work/tasks.txt"  # wide: a long task name must not truncate the path column
 grep -q "plane" "$work/tasks.txt" || fail "lapp tasks list does not list plane"
 grep -qE "plane .*lapp_cli/data/tasks" "$work/tasks.txt" || fail "plane is not the shipped task file"
+
+step "lapp zoo list: the shipped policies, their files matching their cards"
+"$lapp" zoo list | tee "$work/zoo.txt"
+grep -qE "plane-walk .*shipped.*match the card" "$work/zoo.txt" || fail "zoo:plane-walk is not shipped intact"
 
 step "lapp label plane --dry-run"
 "$lapp" label plane --dry-run | tee "$work/label.txt" | tail -n 8

@@ -99,6 +99,9 @@ app = _Typer(
 tasks_app = _Typer(help="List, show and validate task files; print their schema.", no_args_is_help=True,
                    cls=_Group)
 app.add_typer(tasks_app, name="tasks")
+zoo_app = _Typer(help="Pretrained policies shipped with lapp: list them, show a card, add one from a run. Use one "
+                 "wherever a run goes: zoo:NAME.", no_args_is_help=True, cls=_Group)
+app.add_typer(zoo_app, name="zoo")
 
 _SET_HELP = "Override a key of the task (a TOML value, e.g. sim.num_envs=8); repeatable."
 _KV = "KEY=VALUE"
@@ -272,7 +275,8 @@ def train(
     resume: Annotated[str | None, typer.Option(metavar="RUN", help="Continue a run: its folder, or "
                                                "'latest'.")] = None,
     init_from: Annotated[str | None, typer.Option("--init-from", metavar="RUN[:N]", help="Start the policy from "
-                                                  "another run: RUN or RUN:CHECKPOINT (train.init_from).")] = None,
+                                                  "another run: RUN, RUN:CHECKPOINT or zoo:NAME "
+                                                  "(train.init_from).")] = None,
     no_preference: Annotated[bool, typer.Option("--no-preference", help="PPO baseline: no labeller, no "
                                                 "predictor (preference.enabled = false).")] = False,
     paper: Annotated[bool, typer.Option("--paper", help="The paper's method exactly (task.profile = "
@@ -444,7 +448,7 @@ def _naming_flags(flags: Mapping[str, str]) -> Iterator[None]:
         raise exc.naming_flags(flags) from None
 
 
-_RUN_HELP = "Run directory (runs/<task>/<stamp>_<seed>) or 'latest'."
+_RUN_HELP = "Run directory (runs/<task>/<stamp>_<seed>), 'latest' or zoo:NAME (a pretrained policy)."
 _CKPT_HELP = "Checkpoint: iterations completed (e.g. 50) or 'latest'."
 _CMD_HELP = "Forward velocity command, m/s."
 _CMD_DEFAULT = "1.5; 1.0 on stairs"
@@ -593,6 +597,97 @@ def export(
     from lapp_cli.evaluation.commands import run_export
 
     raise typer.Exit(run_export(run, format_, _console(), out=out, checkpoint=checkpoint))
+
+
+@zoo_app.command("list")
+def zoo_list() -> None:
+    """List the zoo's policies: task, training budget, the claim CI checks, and whether the files match the card.
+
+    Looked up in $LAPP_ZOO_DIR, ./zoo (local), then the shipped zoo: the first name found wins."""
+    from rich.table import Table
+    from rich.text import Text
+
+    from lapp_cli.zoo.entries import Entry, find_entries, read_card
+
+    table = Table("name", "task", "source")
+    table.add_column("description", overflow="fold")
+    for column in ("trained", "claim", "files"):
+        table.add_column(column, overflow="fold")
+    for ref in find_entries().values():
+        source = ref.source + "".join(f", shadows {hidden}" for hidden in ref.shadows)
+        try:
+            card = read_card(ref.path / "card.toml")
+        except SpecError as exc:  # one bad entry is shown in its row; the others are still listed
+            table.add_row(Text(ref.name), "?", Text(source), Text(f"cannot read: {exc}"), "", "", "")
+            continue
+        try:
+            Entry(ref.name, ref.path, ref.source, card).verify()
+            check = "match the card"
+        except SpecError as exc:
+            check = f"refused: {exc}"
+        t = card.training
+        clock = "" if t.wall_clock_s is None else f", {t.wall_clock_s / 60:.0f} min"
+        trained = f"{t.iterations} it, {t.env_steps / 1e6:.2f} M env steps{clock}"
+        table.add_row(Text(ref.name), Text(card.task), Text(source), Text(card.description), Text(trained),
+                      Text(card.claim.summary), Text(check))
+    _console().print(table)
+
+
+@zoo_app.command("show")
+def zoo_show(
+    name: Annotated[str, typer.Argument(metavar="NAME", help="Zoo entry name (plane-walk or zoo:plane-walk).")],
+) -> None:
+    """Print an entry's card, then check its files against the card's sha256 (exit 2 on a mismatch)."""
+    from lapp_cli.zoo.entries import find_entry
+
+    entry = find_entry(name)
+    console = _console()
+    console.print(f"zoo:{entry.name}  ({entry.source}: {entry.path})", markup=False, soft_wrap=True)
+    console.print(entry.card_file.read_text(encoding="utf-8"), markup=False, soft_wrap=True, end="")
+    entry.verify()
+    console.print(f"files: {len(entry.card.files)} match the card's sha256", markup=False)
+
+
+@zoo_app.command("add")
+def zoo_add(
+    run: Annotated[str, typer.Argument(metavar="RUN", help="Run directory (or 'latest') to take the policy from.")],
+    name: Annotated[str, typer.Option(metavar="NAME", help="Entry name, e.g. plane-walk (zoo:NAME).")],
+    claim: Annotated[list[str], typer.Option(metavar="METRIC<=X|METRIC>=X", help="What the policy does, as a "
+                                             "bound on an eval metric's mean (CI checks it); repeatable.")],
+    checkpoint: Annotated[str, typer.Option(metavar="N|latest", help=_CKPT_HELP)] = "latest",
+    description: Annotated[str | None, typer.Option(metavar="TEXT", show_default="the task's task.description",
+                                                    help="One line for the card.")] = None,
+    trained_with: Annotated[str | None, typer.Option("--trained-with", metavar="COMMAND",
+                                                     show_default="lapp train spec.toml",
+                                                     help="The command line that trained the run (the run does "
+                                                     "not record it).")] = None,
+    machine: Annotated[str | None, typer.Option(metavar="TEXT", show_default="this machine (OS, CPU, cores)",
+                                                help="Where the run trained.")] = None,
+    command: Annotated[float | None, typer.Option(metavar="M/S", show_default=_CMD_DEFAULT,
+                                                 help="Forward velocity command of the evaluation and the claim, "
+                                                 "m/s.")] = None,
+    episodes: Annotated[int, typer.Option(metavar="N", help="Episodes of the card's evaluation.")] = 10,
+    metric: Annotated[str, typer.Option(metavar="NAMES", help="Eval metric(s) of the card, as for lapp "
+                                        "eval.")] = "all",
+    claim_episodes: Annotated[int, typer.Option("--claim-episodes", metavar="N",
+                                                help="Episodes of the short evaluation CI checks the claim "
+                                                "on.")] = 2,
+    zoo_dir: Annotated[Path, typer.Option("--zoo-dir", metavar="DIR", help="Zoo folder to write NAME/ into "
+                                          "(./zoo is the shipped zoo in a source checkout).")] = Path("zoo"),
+    force: Annotated[bool, typer.Option("--force", help="Replace an entry of that name.")] = False,
+) -> None:
+    """Make a zoo entry from a run checkpoint: weights-only policy, spec, evaluation and card (with sha256)."""
+    from lapp_cli.zoo.add import add_entry
+
+    console = _console()
+    entry = add_entry(run, name, zoo_dir, claim, checkpoint=checkpoint, description=description,
+                      trained_with=trained_with, machine=machine, command=command, episodes=episodes,
+                      metric=metric, claim_episodes=claim_episodes, force=force,
+                      say=lambda line: console.print(line, markup=False, soft_wrap=True, style="dim"))
+    policy = entry.card.policy
+    console.print(f"wrote zoo:{entry.name} to {entry.path} (policy {policy.bytes / 1024:.0f} KiB, sha256 "
+                  f"{entry.card.files[policy.file][:16]}...); claim: {entry.card.claim.summary}",
+                  markup=False, soft_wrap=True)
 
 
 def print_error(exc: SpecError) -> None:

@@ -37,6 +37,8 @@ def _command_used(spec: TaskSpec, command: float | None) -> float | None:
 
 
 def _short(run: RunDir) -> str:
+    if run.label != str(run.path):  # a zoo entry: its name, not the folder it was installed in
+        return run.label
     return f"{run.path.parent.name}/{run.path.name}"
 
 
@@ -46,7 +48,7 @@ def _checkpoint(run: RunDir, which: str | int) -> int:
     one was skipped or the ``latest`` pointer is off.  Returns its number, which names it from then on."""
     path, note = run.select_checkpoint(which)
     if note:
-        note_line(f"{run.path}: {note}")
+        note_line(f"{run.label}: {note}")
     return int(path.name)
 
 
@@ -65,7 +67,7 @@ def evaluate(run: RunDir, spec: TaskSpec, names: Sequence[str], checkpoint: str 
         iteration = lp.iteration
     rule = eval_metrics.success_rule(spec)
     out: dict[str, Any] = {
-        "run": str(run.path), "checkpoint": iteration, "task": spec.task.name,
+        "run": run.label, "checkpoint": iteration, "task": spec.task.name,
         "command": _command_used(spec, command), "episodes": episodes, "randomize": randomize,
         "metrics": results,
     }
@@ -102,7 +104,7 @@ def run_eval(run: str | Path, metric: str | Sequence[str], console: Console, che
     from rich.table import Table
 
     cmd = "none (task has no command)" if result["command"] is None else f"{result['command']:g} m/s"
-    console.print(f"[bold]{escape(result['task'])}[/bold]  run {escape(str(rundir.path))}  "
+    console.print(f"[bold]{escape(result['task'])}[/bold]  run {escape(rundir.label)}  "
                   f"checkpoint {result['checkpoint']}  command {cmd}  {episodes} episodes  "
                   f"randomisation {'on' if randomize else 'off'}",
                   soft_wrap=True)
@@ -181,7 +183,7 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
     spec = run_spec(rundir, overrides)
     checkpoint = _checkpoint(rundir, checkpoint)
     if video is None and frames is None:
-        video = rundir.path / "videos" / f"{checkpoint:06d}.mp4"
+        video = rundir.outputs / "videos" / f"{checkpoint:06d}.mp4"
     if frames is not None:  # before loading the policy and rendering: not after a minute of frames
         check_writable(frames, "--frames", directory=True)
     else:
@@ -248,7 +250,7 @@ def run_plot(run: str | Path, console: Console, out: Path | None = None, checkpo
     has_checkpoint = bool(rundir.checkpoint_folders())
     if has_checkpoint or str(checkpoint) != "latest":
         checkpoint = _checkpoint(rundir, checkpoint)  # damaged ones are named here, not reported as "none yet"
-    out = rundir.path / "plots" if out is None else out
+    out = rundir.outputs / "plots" if out is None else out
     check_writable(out, "--out", directory=True)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -303,7 +305,7 @@ def run_export(run: str | Path, fmt: str, console: Console, out: Path | None = N
     rundir = RunDir.find(run)
     spec = run_spec(rundir)
     checkpoint = _checkpoint(rundir, checkpoint)
-    out = rundir.path / "export" / f"policy_{checkpoint:06d}{SUFFIX[fmt]}" if out is None else out
+    out = rundir.outputs / "export" / f"policy_{checkpoint:06d}{SUFFIX[fmt]}" if out is None else out
     if out.suffix == ".json":
         raise SpecError(None, "--out", "the model file cannot end in .json (the description goes there)")
     check_writable(out, "--out")

@@ -96,7 +96,7 @@ def deployment_info(loaded: LoadedPolicy, fmt: Format, out: Path) -> dict[str, A
         "format": fmt,
         "file": out.name,
         "task": spec.task.name,
-        "run": str(loaded.run.path),
+        "run": loaded.run.label,
         "checkpoint": loaded.iteration,
         "input": {"name": "obs", "shape": ["batch", loaded.env.obs_builder.dim], "dtype": "float32"},
         "output": {"name": "actions", "shape": ["batch", loaded.env.num_actions], "dtype": "float32"},

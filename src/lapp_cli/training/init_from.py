@@ -31,8 +31,9 @@ class InitSource:
 
     @property
     def recorded(self) -> str:
-        """What the new run's spec keeps: the source folder, absolute, and the checkpoint it started from."""
-        return f"{self.run.path.resolve()}:{int(self.checkpoint.name)}"
+        """What the new run's spec keeps: the source folder, absolute (``zoo:NAME`` for a zoo entry), and the
+        checkpoint it started from."""
+        return f"{self.run.reference}:{int(self.checkpoint.name)}"
 
 
 def split_source(value: str) -> tuple[str, str]:
@@ -63,6 +64,27 @@ def _obs_layout(terms: list[ObsTerm], robot: str) -> list[tuple[str, int, float]
 
     schema = schema_for(robot)
     return [(t.name, schema[t.name].size if t.name in schema else 0, float(t.scale)) for t in terms]
+
+
+def layout_sizes(spec: TaskSpec) -> tuple[int, int, int]:
+    """The values the actor and the critic take and the actions the actor gives, by ``spec``'s layout."""
+    from lapp_cli.state import schema_for
+
+    critic = spec.observation.critic or spec.observation.policy
+    return (sum(size for _, size, _ in _obs_layout(spec.observation.policy, spec.sim.robot)),
+            sum(size for _, size, _ in _obs_layout(critic, spec.sim.robot)),
+            schema_for(spec.sim.robot)["actions"].size)
+
+
+def describe_layout(spec: TaskSpec, critic: bool = False) -> str:
+    """``spec``'s layout in one phrase: each observation term with its value count, and the actions."""
+    obs, critic_obs, actions = layout_sizes(spec)
+    terms = ", ".join(f"{name} {size}" for name, size, _ in _obs_layout(spec.observation.policy, spec.sim.robot))
+    text = f"observation.policy {terms} ({obs} values), {actions} actions ({spec.sim.robot})"
+    if critic:
+        text += (f", observation.critic {critic_obs} values, ppo.actor_hidden {list(spec.ppo.actor_hidden)}, "
+                 f"ppo.critic_hidden {list(spec.ppo.critic_hidden)}")
+    return text
 
 
 def _layout_difference(kind: str, there: list[tuple[str, int, float]], here: list[tuple[str, int, float]]
@@ -134,7 +156,8 @@ def check_fits(source: InitSource, target: TaskSpec) -> None:
     """SpecError naming every layout difference (exit 2 in the CLI), before any run folder is created."""
     diffs = layout_differences(source.spec, target, target.train.init_critic)
     if diffs:
-        raise SpecError(None, KEY, f"the policy of {source.recorded} does not fit this task: " + "; ".join(diffs))
+        raise SpecError(None, KEY, f"the policy of {source.recorded} does not fit this task: " + "; ".join(diffs)
+                        + f" (source: {describe_layout(source.spec)}; this task: {describe_layout(target)})")
 
 
 def check_readable(source: InitSource, critic: bool) -> None:

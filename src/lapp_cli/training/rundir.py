@@ -78,7 +78,12 @@ class RunDir:
 
     @classmethod
     def find(cls, run: str | Path, root: str | Path = "runs", task: str | None = None) -> RunDir:
-        """A run folder by path, or ``latest``: the newest run under ``root`` (for ``task`` if given)."""
+        """A run folder by path, ``latest``: the newest run under ``root`` (for ``task`` if given), or
+        ``zoo:NAME``: a pretrained policy of the zoo, read as a run with one checkpoint (``lapp_cli.zoo``)."""
+        if str(run).startswith("zoo:"):  # the one place a zoo name becomes a run: its files checked first
+            from lapp_cli.zoo.entries import find_run
+
+            return find_run(str(run))
         if str(run) != "latest":
             path = Path(run)
             try:
@@ -86,8 +91,8 @@ class RunDir:
             except (OSError, ValueError):  # a name the OS rejects
                 exists = folder = False
             if not exists:
-                raise SpecError(path, None, "does not exist; expected a run folder (runs/<task>/<stamp>_<seed>) "
-                                "or 'latest'")
+                raise SpecError(path, None, "does not exist; expected a run folder (runs/<task>/<stamp>_<seed>), "
+                                "'latest' or zoo:NAME (lapp zoo list)")
             if not folder:
                 raise SpecError(path, None, "is a file; expected a run folder (runs/<task>/<stamp>_<seed>)")
             if not (path / "spec.toml").is_file():
@@ -100,6 +105,21 @@ class RunDir:
             raise SpecError(None, None, f"no runs{of} under {Path(root)}/ yet; train one first, e.g. "
                             f"lapp train {task or 'plane'}")
         return cls(runs[-1].parent)
+
+    @property
+    def label(self) -> str:
+        """How messages and ``--json`` name the run: its path as given (``zoo:NAME`` for a zoo entry)."""
+        return str(self.path)
+
+    @property
+    def reference(self) -> str:
+        """What names the run from anywhere later (a warm start's ``train.init_from``): its absolute path."""
+        return str(self.path.resolve())
+
+    @property
+    def outputs(self) -> Path:
+        """Where videos, plots and exports go unless a flag says otherwise: inside the run."""
+        return self.path
 
     @property
     def spec_file(self) -> Path:
