@@ -23,12 +23,13 @@ ZOO = ROOT / "zoo"
 SHIPPED = sorted(p.name for p in ZOO.iterdir() if (p / "card.toml").is_file())
 
 
-def lapp(*args: str, cwd: Path | None = None, zoo_dir: Path | None = None) -> subprocess.CompletedProcess[str]:
+def lapp(*args: str, cwd: Path | None = None, zoo_dir: Path | None = None,
+         columns: int = 200) -> subprocess.CompletedProcess[str]:
     """The console script in the test's scratch working folder (no ./zoo there: the shipped zoo answers)."""
     env = {k: v for k, v in os.environ.items() if k not in ("LAPP_ZOO_DIR", "LAPP_TASKS_DIR")}
     if zoo_dir is not None:
         env["LAPP_ZOO_DIR"] = str(zoo_dir)
-    env["COLUMNS"] = "200"
+    env["COLUMNS"] = str(columns)
     return subprocess.run([LAPP, *args], cwd=cwd or Path.cwd(), capture_output=True, text=True, timeout=300, env=env)
 
 
@@ -124,6 +125,14 @@ def test_zoo_list_shows_each_entry_and_whether_its_files_match() -> None:
     assert out.returncode == 0, out.stderr
     row = next(line for line in out.stdout.splitlines() if "plane-walk" in line)
     assert "plane" in row and "shipped" in row and "match the card" in row and "300 it" in row
+
+
+@pytest.mark.e2e
+def test_zoo_list_never_cuts_a_name_on_a_narrow_terminal() -> None:
+    out = lapp("zoo", "list", columns=60)
+    assert out.returncode == 0, out.stderr
+    assert any("plane-walk" in line for line in out.stdout.splitlines()), out.stdout
+    assert max(len(line) for line in out.stdout.splitlines()) <= 60
 
 
 @pytest.mark.e2e

@@ -601,7 +601,8 @@ def export(
 
 @zoo_app.command("list")
 def zoo_list() -> None:
-    """List the zoo's policies: task, training budget, the claim CI checks, and whether the files match the card.
+    """List the zoo's policies: task, source, training budget, and whether the files match the card (the
+    description and the claim CI checks: `lapp zoo show NAME`).
 
     Looked up in $LAPP_ZOO_DIR, ./zoo (local), then the shipped zoo: the first name found wins."""
     from rich.table import Table
@@ -609,16 +610,16 @@ def zoo_list() -> None:
 
     from lapp_cli.zoo.entries import Entry, find_entries, read_card
 
-    table = Table("name", "task", "source")
-    table.add_column("description", overflow="fold")
-    for column in ("trained", "claim", "files"):
+    table = Table(caption="the card of one: lapp zoo show NAME")
+    table.add_column("name", no_wrap=True)  # a name is what the user types next: never cut
+    for column in ("task", "source", "trained", "files"):
         table.add_column(column, overflow="fold")
     for ref in find_entries().values():
         source = ref.source + "".join(f", shadows {hidden}" for hidden in ref.shadows)
         try:
             card = read_card(ref.path / "card.toml")
         except SpecError as exc:  # one bad entry is shown in its row; the others are still listed
-            table.add_row(Text(ref.name), "?", Text(source), Text(f"cannot read: {exc}"), "", "", "")
+            table.add_row(Text(ref.name), "?", Text(source), "", Text(f"cannot read: {exc}"))
             continue
         try:
             Entry(ref.name, ref.path, ref.source, card).verify()
@@ -628,8 +629,7 @@ def zoo_list() -> None:
         t = card.training
         clock = "" if t.wall_clock_s is None else f", {t.wall_clock_s / 60:.0f} min"
         trained = f"{t.iterations} it, {t.env_steps / 1e6:.2f} M env steps{clock}"
-        table.add_row(Text(ref.name), Text(card.task), Text(source), Text(card.description), Text(trained),
-                      Text(card.claim.summary), Text(check))
+        table.add_row(Text(ref.name), Text(card.task), Text(source), Text(trained), Text(check))
     _console().print(table)
 
 
