@@ -12,7 +12,6 @@ in ``state`` are current; contact forces and ``torques`` are those of the last p
 
 from __future__ import annotations
 
-import os
 from collections.abc import Collection
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +25,8 @@ from lapp_backends.robots import resolve_robot
 from lapp_backends.rotations import namespace, rotate
 from mujoco import batch as mj_batch
 
+from lapp_cli.io import available_cores
+
 if TYPE_CHECKING:
     from lapp_cli.spec.models import SimSpec
 
@@ -33,13 +34,6 @@ _BAD_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWa
                                   mujoco.mjtWarning.mjWARN_BADQACC)]
 _VEL = int(mujoco.mjtStage.mjSTAGE_VEL)
 _NONE = int(mujoco.mjtStage.mjSTAGE_NONE)
-
-
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 class MujocoBackend(BackendCore):

@@ -9,6 +9,14 @@ from pathlib import Path
 from typing import BinaryIO
 
 
+def available_cores() -> int:
+    """The cores this process may run on: its CPU affinity (taskset, a container's cpuset), not the machine's."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
     """Write through ``write(fileobj)`` to a temporary file in the same folder, fsync, then rename."""
     path = Path(path)

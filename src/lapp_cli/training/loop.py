@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from lapp_cli.io import available_cores
 from lapp_cli.spec.models import TaskSpec
 from lapp_cli.training.checkpoint import Checkpointer
 from lapp_cli.training.logger import RunLogger, mean_env_logs
@@ -54,7 +55,9 @@ class Trainer:
         from lapp_cli.training.preference import PreferenceListener, SegmentListener
         from lapp_cli.training.vecenv import LappVecEnv
 
-        torch.set_num_threads(spec.train.torch_threads)
+        # at most one thread per core this process may use: more OpenMP threads than cores spin against each other
+        self.update_threads = min(spec.train.torch_threads, available_cores())
+        torch.set_num_threads(self.update_threads)
         self.spec, self.run, self.log = spec, run, log
         self.on_iteration = on_iteration
         torch.manual_seed(spec.sim.seed)
@@ -188,7 +191,7 @@ class Trainer:
                 logs.append(extras["log"])
             alg.compute_returns(obs)
         t1 = time.perf_counter()
-        torch.set_num_threads(spec.train.torch_threads)  # the physics threads are idle during the update
+        torch.set_num_threads(self.update_threads)  # the physics threads are idle during the update
         losses = alg.update()
         t2 = time.perf_counter()
         self.iteration = it
