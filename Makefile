@@ -55,7 +55,7 @@ train: setup
 	$(VENV)/bin/lapp train tasks/plane.toml $(TRAIN_SETS) $(TRAIN_ARGS)
 
 # Fill the `<!-- lapp report ARGS -->` tables of README.md and docs/ from the kept results/ folders
-# (lapp_cli/sweep/docs_tables.py; tests/test_docs_tables.py fails while one is stale).
+# (lapp_cli/sweep/docs_tables.py; tests/sweep/test_docs_tables.py fails while one is stale).
 .PHONY: docs
 docs: setup
 	$(PY) -m lapp_cli.sweep.docs_tables README.md $$(find docs -name '*.md' | sort)

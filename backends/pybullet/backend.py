@@ -22,7 +22,7 @@
 
 Known differences from MuJoCo (physics, not bookkeeping): Bullet's contacts are rigid (no solref/solimp
 softness) and PyBullet has no joint armature (in flight, with the armature set to 0 in a copy of the robot
-file, every entry of the two backends' state agrees to 3e-4; see tests/test_pybullet_parity.py).  Right
+file, every entry of the two backends' state agrees to 3e-4; see tests/backends/pybullet/test_backend.py).  Right
 after a reset the contact entries are 0 (MuJoCo reports the contacts of the spawn pose); the first step
 fills them.
 """
