@@ -352,7 +352,7 @@ def label(
     try:
         batch = _pairs_file_errors(lambda: run_label(spec, segments, out, console), segments)
     except LabellerError as exc:  # a missing or rejected key, an unknown model: fix a setting, no retry helps
-        raise SpecError(getattr(spec, "_source", None), exc.key, str(exc)) from None
+        raise SpecError(spec.source_file, exc.key, str(exc)) from None
     except LabellingFailed as exc:
         error_line(str(exc))
         raise typer.Exit(1) from None

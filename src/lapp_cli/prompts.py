@@ -69,7 +69,7 @@ def template_path(spec: TaskSpec) -> Path:
     the shipped ``prompts/`` folder."""
     from lapp_cli.spec.loader import find_file
 
-    source = Path(getattr(spec, "_source", None) or Path.cwd() / "task.toml")
+    source = Path(spec.source_file or Path.cwd() / "task.toml")
     found = find_file(template_name(spec), source)
     if found is None:
         raise FileNotFoundError(f"prompt template {template_name(spec)!r} not found")

@@ -41,7 +41,7 @@ def replay(spec: TaskSpec, arg: str) -> Labeller:
     from lapp_cli.labels.replay import ReplayLabeller
     from lapp_cli.spec.loader import find_file
 
-    source = getattr(spec, "_source", None)
+    source = spec.source_file
     found = find_file(arg, Path(source)) if source else None
     return ReplayLabeller(found or arg)
 

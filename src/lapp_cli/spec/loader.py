@@ -360,7 +360,7 @@ def _format_validation(exc: ValidationError, where: Callable[[Loc], str], data: 
         key = _dotted(loc)
         if err["type"] == "extra_forbidden":
             model = _model_at(loc)
-            fields = list(model.model_fields) if model else []
+            fields = [n for n, f in model.model_fields.items() if not f.exclude] if model else []
             if len(loc) > 3 and ".".join(map(str, loc[:-2])) in NAMED_TABLES:
                 fields += list(TABLE_KEYS)
             hint = close_match(str(loc[-1]), fields) if fields else ""
@@ -678,6 +678,7 @@ def load_task(path: str | Path, overrides: list[str] | None = None, *, from_run:
                                  ) from None
     except RecursionError:  # a table nested thousands deep
         raise SpecError(path, None, "nested too deeply") from None
+    spec = spec.model_copy(update={"source_file": path.resolve()})  # a field no file may set: not validated
     if spec.task.plugins:  # before the names are checked: plug-ins add reward terms, metrics, ...
         plugin_problems: list[SpecError] = []
         _load_plugins(spec, path, from_run, plugin_problems)
@@ -689,7 +690,6 @@ def load_task(path: str | Path, overrides: list[str] | None = None, *, from_run:
         problems.append(exc)
     if problems:
         raise SpecError.many(problems)
-    spec._source = path.resolve()  # type: ignore[attr-defined]
     return spec
 
 

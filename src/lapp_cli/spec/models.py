@@ -9,9 +9,11 @@ file extending another changes one entry; in memory they are the ordered lists t
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 Range = tuple[float, float]
 
@@ -612,6 +614,15 @@ class TaskSpec(Strict):
     ppo: PpoSpec = Field(default_factory=PpoSpec, description="PPO")
     train: TrainSpec = Field(default_factory=TrainSpec, description="the run")
     eval: EvalSpec = Field(default_factory=EvalSpec, description="lapp eval")
+    # Set by the loader, never read from a file: files named in the task (templates, replay files) are found
+    # next to it.  Excluded from every dump, so a saved spec.toml does not carry the path it was loaded from.
+    source_file: Path | None = Field(default=None, exclude=True, description="the task file it was loaded from")
+
+    @field_validator("source_file", mode="before")
+    @classmethod
+    def _not_from_a_file(cls, value: Any) -> Any:
+        """A file that says ``source_file = ...`` gets the unknown-key error of any other stray key."""
+        raise PydanticCustomError("extra_forbidden", "Extra inputs are not permitted")
 
 
 # --- the schema, for `lapp tasks schema` ------------------------------------------------------------------
@@ -659,6 +670,8 @@ def schema_rows(model: type[BaseModel] | None = None, prefix: str = "") -> list[
     model = model or TaskSpec
     rows: list[tuple[str, str, str, str]] = []
     for name, info in model.model_fields.items():
+        if info.exclude:  # set by the loader, not a key of the file
+            continue
         key = f"{prefix}{name}"
         inner = _models_in(info.annotation)
         if key in NAMED_TABLES:  # tables of entries: the entry's fields, then order and enabled

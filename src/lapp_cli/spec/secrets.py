@@ -112,7 +112,7 @@ def check_sendable(spec: TaskSpec) -> None:
     (loading such a spec is fine: eval, play and export never talk to the LLM)."""
     keys = redacted_keys(spec)
     if keys:
-        file = getattr(spec, "_source", None)
+        file = spec.source_file
         raise SpecError.many([SpecError(file, key, "holds a credential that was redacted when the spec was "
                                         f"saved; give it again (--set {key}=...) or keep credentials in the "
                                         "environment (llm.api_key_env names the variable)") for key in keys])

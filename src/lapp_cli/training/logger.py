@@ -45,7 +45,7 @@ def mean_env_logs(logs: Iterable[Mapping[str, Any]]) -> dict[str, float]:
 def check_logger_ready(spec: TaskSpec) -> None:
     """Before any rollout: the package ``train.logger`` needs is installed (looked up, not imported)."""
     if spec.train.logger == "wandb" and importlib.util.find_spec("wandb") is None:
-        raise SpecError(getattr(spec, "_source", None), "train.logger",
+        raise SpecError(spec.source_file, "train.logger",
                         f"'wandb' needs the wandb package, which is not installed: {WANDB_INSTALL}")
 
 

@@ -23,7 +23,7 @@ from lapp_cli.training.rundir import RunDir, read_meta
 def _new_run(spec: TaskSpec) -> RunDir:
     run = RunDir.create(spec.train.run_dir, spec.task.name, spec.sim.seed, dumps_toml(spec))
     # The run keeps its own copy of the prompt template, so it reloads anywhere (eval, resume).
-    template = find_file(spec.prompt.template, Path(spec._source))  # type: ignore[attr-defined]
+    template = find_file(spec.prompt.template, spec.source_file or Path.cwd() / "task.toml")
     if template is not None:
         target = run.path / spec.prompt.template
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -61,7 +61,7 @@ def check_labeller_ready(spec: TaskSpec) -> None:
     try:
         read_api_key(spec.llm)  # the key itself stays where it is: only whether it is there matters here
     except LabellerError as exc:
-        raise SpecError(getattr(spec, "_source", None), exc.key, str(exc)) from None
+        raise SpecError(spec.source_file, exc.key, str(exc)) from None
 
 
 def warn_over_budget(spec: TaskSpec, console: Console) -> None:
