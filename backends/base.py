@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 if TYPE_CHECKING:
     from torch import Tensor
 
+    from lapp_cli.spec.errors import SpecProblem
     from lapp_cli.spec.models import SimSpec
 
 
@@ -45,6 +46,11 @@ class Backend(Protocol):
     def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
         """``reads``: the state entries the task reads (None: every entry of the robot family's schema); a
         backend may keep and fill only those and what they need (``Family.closure``)."""
+
+    @classmethod
+    def check_supported(cls, sim: SimSpec) -> list[SpecProblem]:
+        """What of ``sim`` this backend cannot build, one problem per key (``[]``: it builds all of it).
+        Asked when a task naming this backend is loaded, before any simulator starts, so it must be cheap."""
 
     def reset(self, ids: Tensor | None = None) -> None:
         """Reset the given envs (all when None) and refresh their entries of ``state``."""

@@ -18,7 +18,7 @@ def legged_task_files() -> list[Path]:
     """The shipped tasks of legged robots: the ones PyBullet builds (the Shadow Hands' run on MuJoCo only)."""
     from lapp_backends.robots import resolve_robot
 
-    from lapp_cli.spec import load_task
+    from lapp_cli.validate import load_task
 
     return [p for p in sorted(TASKS.glob("*.toml")) if resolve_robot(load_task(p).sim.robot).family == "legged"]
 

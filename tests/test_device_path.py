@@ -24,10 +24,10 @@ from lapp_cli.env import TaskEnv, backend_device
 from lapp_cli.observations import ObservationBuilder
 from lapp_cli.predictor import fit_pairs
 from lapp_cli.segments import buffer_for
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import PreferenceSpec
 from lapp_cli.training.preference import PreferenceListener, SegmentListener
 from lapp_cli.training.vecenv import LappVecEnv
+from lapp_cli.validate import load_task
 
 TASKS = Path(__file__).resolve().parents[1] / "tasks"
 # 4 envs, 8-step windows, 0.3 s episodes (15 steps): rollouts of a few dozen steps end episodes and close windows

@@ -18,10 +18,11 @@ from tensordict import TensorDict
 
 from lapp_cli.evaluation.commands import run_compare, run_eval, run_export, run_plot
 from lapp_cli.evaluation.policy import load_policy
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, TASKS
 from .test_training import SMALL

@@ -18,8 +18,9 @@ from lapp_cli.evaluation.episodes import EpisodeRecorder
 from lapp_cli.evaluation.policy import eval_spec
 from lapp_cli.evaluation.render import GifSink, Mp4Sink, PngSink
 from lapp_cli.metrics import METRICS
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 
 from .conftest import TASKS
 

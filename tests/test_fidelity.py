@@ -12,8 +12,8 @@ import torch
 from lapp_backends.common import StepHistory, start_episodes, update_previous_step_entries
 
 from lapp_cli.prompts import PromptBuilder, template_path, template_problems
-from lapp_cli.spec import load_task
 from lapp_cli.spec.profiles import PROFILES, flat
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, SMALL, TASKS
 

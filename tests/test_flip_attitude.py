@@ -17,8 +17,8 @@ from lapp_backends.mujoco import MujocoBackend
 
 from lapp_cli.metrics.library import episode_metric
 from lapp_cli.rewards.compose import RewardComposer
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import RewardTermSpec
+from lapp_cli.validate import load_task
 
 from .conftest import TASKS
 

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from lapp_cli.io import load_tensors
-from lapp_cli.spec import load_task
 from lapp_cli.training.init_from import layout_differences, split_source
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, SMALL, TASKS
 

@@ -13,8 +13,8 @@ from lapp_cli.labels.scripted import ScriptedLabeller, ScriptedTeacher
 from lapp_cli.labels.vote import count_votes
 from lapp_cli.metrics.library import compute
 from lapp_cli.pairs import PairSet
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import CriterionSpec, TeacherSpec
+from lapp_cli.validate import load_task
 
 TASKS = Path(__file__).resolve().parents[1] / "tasks"
 T, DT = 24, 0.02

@@ -12,8 +12,8 @@ from rich.console import Console
 from lapp_cli.labels.commands import labelling_schedule, run_label, run_label_dry_run
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
-from lapp_cli.spec import load_task
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 

@@ -16,8 +16,9 @@ from lapp_cli.labels.llm import LitellmLabeller, retry_after_seconds
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import count_tokens
-from lapp_cli.spec import TaskSpec, load_task
+from lapp_cli.spec import TaskSpec
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 
@@ -256,7 +257,7 @@ CHILD = """
 import sys
 from lapp_cli.labels import make_labeller
 from lapp_cli.pairs import PairSet
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 spec = load_task(sys.argv[1])
 spec.llm = spec.llm.model_copy(update={"labeller": "openai/test-model", "api_base": sys.argv[2],
                                        "api_key_env": sys.argv[5], "cache": sys.argv[3], "concurrency": 1,

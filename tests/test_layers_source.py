@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from lapp_cli.spec import SpecError, load_task, resolved_dict
+from lapp_cli.spec import SpecError, resolved_dict
 from lapp_cli.spec.loader import dumps_toml
 from lapp_cli.spec.models import schema_rows
+from lapp_cli.validate import load_task
 
 from .conftest import TASKS
 

@@ -21,8 +21,8 @@ from lapp_cli import cli
 from lapp_cli.labels.commands import budget_warning, cap_reached, estimate_bill, rollout_pairs, run_label_dry_run
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
-from lapp_cli.spec import load_task
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, SMALL, TASKS
 

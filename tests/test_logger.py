@@ -22,8 +22,9 @@ from typing import Any
 import pytest
 
 from lapp_cli import cli
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.training.logger import RunLogger
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, SMALL, TASKS
 

@@ -16,7 +16,7 @@ import torch
 
 from lapp_cli.env import TaskEnv
 from lapp_cli.evaluation.metrics import success_rule
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, WARP_DEVICE
 

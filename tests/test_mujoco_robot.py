@@ -7,9 +7,9 @@ import importlib.util
 import mujoco
 import numpy as np
 import pytest
-from lapp_backends.mujoco.menagerie import robot_from_model
 from lapp_backends.mujoco.model import build_mjcf, restitution_solref
 from lapp_backends.robots import load_robot
+from lapp_backends.robots.menagerie import robot_from_model
 from lapp_backends.terrain import build_terrain
 
 from lapp_cli.spec.models import SimSpec

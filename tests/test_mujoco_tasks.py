@@ -8,7 +8,7 @@ import pytest
 import torch
 from lapp_backends.mujoco import MujocoBackend
 
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 
 torch.set_num_threads(1)
 TASKS = sorted((Path(__file__).resolve().parents[1] / "tasks").glob("*.toml"))

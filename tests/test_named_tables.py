@@ -18,7 +18,8 @@ from pydantic import BaseModel
 
 from lapp_cli.evaluation import metrics as em
 from lapp_cli.predictor.features import FeatureLayout
-from lapp_cli.spec import SpecError, TaskSpec, dumps_toml, load_task, models
+from lapp_cli.spec import SpecError, TaskSpec, dumps_toml, models
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, TASKS
 

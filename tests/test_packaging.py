@@ -132,7 +132,7 @@ def test_unpacked_wheel_finds_its_tasks(wheel: Path, tmp_path: Path) -> None:
     empty.mkdir()
     code = ("import lapp_cli, lapp_backends\n"
             "from lapp_cli.tasks import list_tasks, resolve_task, shipped_dir\n"
-            "from lapp_cli.spec.loader import load_task\n"
+            "from lapp_cli.validate import load_task\n"
             f"assert lapp_cli.__file__.startswith({str(site)!r}), lapp_cli.__file__\n"
             f"assert lapp_backends.__file__.startswith({str(site)!r}), lapp_backends.__file__\n"
             "assert shipped_dir().name == 'data', shipped_dir()\n"

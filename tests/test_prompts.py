@@ -20,9 +20,10 @@ from lapp_cli.prompts import (
     serialize_segment,
     template_problems,
 )
-from lapp_cli.spec import SpecError, TaskSpec, load_task
+from lapp_cli.spec import SpecError, TaskSpec
 from lapp_cli.spec.models import LlmVar
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT
 

@@ -11,9 +11,10 @@ from lapp_backends.pybullet import PybulletBackend
 from lapp_backends.pybullet.support import SUPPORTED_TERRAINS
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
+from lapp_cli.validate import load_task
 
 from .conftest import SMALL, TASKS, legged_task_files
 

@@ -17,11 +17,12 @@ from lapp_cli.predictor.features import FeatureLayout
 from lapp_cli.predictor.networks import NetConfig
 from lapp_cli.predictor.queries import QueryPlan, choose, pair_probabilities, planned_pairs, select_queries
 from lapp_cli.prompts import import_litellm
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.spec.models import QuerySpec
 from lapp_cli.state import schema_for
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _find_resumed
+from lapp_cli.validate import load_task
 
 from .conftest import TASKS
 from .test_labels_commands import console, saved_pairs

@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import load_task
 from lapp_cli.state import FamilyFileError, schema_for
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP
 

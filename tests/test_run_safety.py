@@ -25,10 +25,11 @@ from rich.console import Console
 from lapp_cli.evaluation.commands import run_eval, run_export, run_play, run_plot
 from lapp_cli.evaluation.metrics import EmptyEpisodeWarning, Episodes, summarize
 from lapp_cli.labels.loopback import LoopbackServer
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run, run_training
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, SMALL, TASKS
 

@@ -10,7 +10,7 @@ import torch
 
 from lapp_cli.pairs import PairSet
 from lapp_cli.segments import SegmentBuffer, buffer_for, capture_names
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 
 TASKS = Path(__file__).resolve().parents[1] / "tasks"
 T = 6

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from lapp_cli.spec import SpecError, load_task, resolved_dict
+from lapp_cli.spec import SpecError, resolved_dict
 from lapp_cli.spec.loader import dumps_toml, parse_override
 from lapp_cli.spec.secrets import check_sendable
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, TASKS, legged_task_files
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, TASKS
 

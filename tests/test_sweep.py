@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapp_cli.spec import load_task
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.sweep.commands import check_trials
 from lapp_cli.sweep.report import load_summary, markdown, metric_curve, reward_curve
 from lapp_cli.sweep.runner import checkpoint_points, cost_share, schedule
 from lapp_cli.sweep.spec import load_sweep
 from lapp_cli.sweep.trials import SweepDir, Trial, expand
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, SMALL
 

@@ -17,10 +17,10 @@ from lapp_cli.labels.cache import cache_key
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.predictor import PreferenceReward
-from lapp_cli.spec import load_task
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, SMALL, TASKS
 

@@ -14,11 +14,11 @@ from rich.console import Console
 
 from lapp_cli.predictor import FeatureLayout, fit_ensemble
 from lapp_cli.predictor.synthetic import labelled_pairs
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import PreferenceSpec, StateSpec
 from lapp_cli.training.display import TrainDisplay
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, SMALL, TASKS
 

@@ -12,8 +12,9 @@ import torch
 from lapp_backends.common import like
 from lapp_backends.mujoco import MujocoBackend
 
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.spec.models import InitSpec, TerrainSpec
+from lapp_cli.validate import load_task
 
 from .conftest import LAPP, ROOT, SMALL, TASKS, WARP_DEVICE
 from .test_backend_conformance import trot_action

@@ -27,6 +27,7 @@ from lapp_backends.rotations import namespace, rotate
 from mujoco import batch as mj_batch
 
 if TYPE_CHECKING:
+    from lapp_cli.spec.errors import SpecProblem
     from lapp_cli.spec.models import SimSpec
 
 _BAD_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -59,6 +60,12 @@ class MujocoBackend(BackendCore):
         return super().__new__(cls)
 
     label = "MuJoCo"  # in the CPU-tensor error
+
+    @classmethod
+    def check_supported(cls, sim: SimSpec) -> list[SpecProblem]:
+        """Nothing: MuJoCo builds every robot, terrain and scene lapp describes."""
+        return []
+
 
     def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
         self._require_cpu(device, self.label)

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["PybulletBackend"]
+from lapp_backends.pybullet.support import check_supported  # the light path of ``lapp_backends.problems``
+
+__all__ = ["PybulletBackend", "check_supported"]
 
 
 def __getattr__(name: str) -> Any:

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pybullet as p
 import torch
+from lapp_backends import refuse
 from lapp_backends.base import StepResult
 from lapp_backends.common import MAX_SPEED, BackendCore, RawReadout
 from lapp_backends.pybullet.frames import InertialFrame, wxyz_to_xyzw, xyzw_to_wxyz
@@ -49,6 +50,7 @@ from lapp_backends.robots import Robot, load_robot
 from lapp_backends.rotations import rotate, rotate_inverse
 
 if TYPE_CHECKING:
+    from lapp_cli.spec.errors import SpecProblem
     from lapp_cli.spec.models import SimSpec
 
 GRAVITY = 9.81  # m/s^2, MuJoCo's default
@@ -111,10 +113,15 @@ class Layout:
 
 
 class PybulletBackend(BackendCore):
+    @classmethod
+    def check_supported(cls, sim: SimSpec) -> list[SpecProblem]:
+        """What of ``sim`` PyBullet cannot run (``support.check_supported``)."""
+        return check_supported(sim)
+
     def __init__(self, sim: SimSpec, device: str = "cpu", robots_per_client: int | None = None,
                  reads: Collection[str] | None = None) -> None:
         self._require_cpu(device, "PyBullet")
-        check_supported(sim)
+        refuse(check_supported(sim))
         self._setup_core(sim, load_robot(sim.robot), reads)
         per = robots_per_client or min(self.terrain.num_tiles, MAX_ROBOTS_PER_CLIENT)
         self.robots_per_client = max(1, min(per, self.num_envs))

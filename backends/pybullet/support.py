@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from lapp_backends.support import check_legged_robot
+from lapp_backends.support import legged_robot_problems
 
-from lapp_cli.spec import SpecError
+from lapp_cli.spec.errors import SpecProblem
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import SimSpec
@@ -14,12 +14,12 @@ if TYPE_CHECKING:
 SUPPORTED_TERRAINS = ("plane", "stairs", "obstacles", "slope", "wave")
 
 
-def check_supported(sim: SimSpec, file: str | None = None) -> None:
-    """Raise ``SpecError`` (naming the key) for a sim section this backend cannot run."""
+def check_supported(sim: SimSpec) -> list[SpecProblem]:
+    """What of ``sim`` this backend cannot run, one problem per key."""
     if sim.terrain.type not in SUPPORTED_TERRAINS:
-        raise SpecError(file, "sim.terrain.type", f"terrain {sim.terrain.type!r} is not supported on pybullet "
-                        f"(supported: {', '.join(SUPPORTED_TERRAINS)})")
-    check_legged_robot(sim, file, "pybullet", "it builds legged robots from their bodies")
+        return [SpecProblem(("sim", "terrain", "type"), f"terrain {sim.terrain.type!r} is not supported on "
+                            f"pybullet (supported: {', '.join(SUPPORTED_TERRAINS)})")]
+    return legged_robot_problems(sim, "pybullet", "it builds legged robots from their bodies")
 
 
 __all__ = ["SUPPORTED_TERRAINS", "check_supported"]

@@ -331,7 +331,7 @@ def resolve_robot(name: str) -> Robot:
     """A ``[sim] robot`` value: a built-in name, a path to a robot file, or ``menagerie:<name>``; read once
     per process (the backend, the task loader and the state schema all ask for it)."""
     if name.startswith("menagerie:"):
-        from lapp_backends.mujoco.menagerie import load_menagerie_robot
+        from lapp_backends.robots.menagerie import load_menagerie_robot  # why: it imports mujoco to read the model
 
         return load_menagerie_robot(name.partition(":")[2])
     return load_robot(name)

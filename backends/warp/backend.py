@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 import torch
+from lapp_backends import refuse
 from lapp_backends.mujoco.articulated import ArticulatedBackend
 from lapp_backends.mujoco.backend import MujocoBackend
 from lapp_backends.mujoco.parts import PartsBackend
@@ -32,6 +33,7 @@ from lapp_backends.robots import resolve_robot
 from lapp_backends.warp.support import check_supported
 
 if TYPE_CHECKING:
+    from lapp_cli.spec.errors import SpecProblem
     from lapp_cli.spec.models import SimSpec
 
 # what set_const derives from masses and inertias (its FIXED and INERT0 groups)
@@ -70,8 +72,13 @@ class WarpBackend(MujocoBackend):
     contacts_per_world = 64
     constraints_per_world = 256
 
+    @classmethod
+    def check_supported(cls, sim: SimSpec) -> list[SpecProblem]:
+        """What of ``sim`` warp cannot run (``support.check_supported``)."""
+        return check_supported(sim)
+
     def __init__(self, sim: SimSpec, device: str | None = None, reads: Collection[str] | None = None) -> None:
-        check_supported(sim)
+        refuse(check_supported(sim))
         os.environ.setdefault("WARP_CACHE_PATH", os.path.expanduser("~/.cache/warp"))  # kernels compile once
         import warp as wp
 

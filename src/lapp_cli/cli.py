@@ -169,8 +169,9 @@ def tasks_show(
     set_: Annotated[list[str] | None, typer.Option("--set", metavar=_KV, help=_SET_HELP)] = None,
 ) -> None:
     """Show a task: a summary, or the resolved spec that a run would save."""
-    from lapp_cli.spec import dumps_toml, load_task
+    from lapp_cli.spec import dumps_toml
     from lapp_cli.tasks import resolve_task
+    from lapp_cli.validate import load_task
 
     spec = load_task(resolve_task(task), set_ or [])
     if resolved:
@@ -237,7 +238,7 @@ def tasks_validate(
     files: Annotated[list[Path], typer.Argument(metavar="FILE", help="Task TOML files.")],
 ) -> None:
     """Validate task files; exit 2 if any has a problem, naming the file and dotted key of each."""
-    from lapp_cli.spec import load_task
+    from lapp_cli.validate import load_task
 
     bad = 0
     for path in files:
@@ -316,8 +317,8 @@ def label(
     Exit codes: 0 labels written; 1 no pair got a usable label (nothing written, the reason on one line);
     2 bad input (task, pairs file, --out, cache, API key or model rejected); 3 budget cap hit with
     llm.on_budget = "stop" (what was labelled is written)."""
-    from lapp_cli.spec import load_task
     from lapp_cli.tasks import resolve_task
+    from lapp_cli.validate import load_task
 
     overrides, flags = _overrides([("--paper", "task.profile", "paper" if paper else None)], set_,
                                   [("--llm", "llm.labeller", llm or None)])
@@ -373,8 +374,8 @@ def fit(
                                              help="Seed of the member initialisations and the split.")] = None,
 ) -> None:
     """Fit the preference-predictor ensemble on a saved labelled dataset and print the member table."""
-    from lapp_cli.spec import load_task
     from lapp_cli.tasks import resolve_task
+    from lapp_cli.validate import load_task
 
     spec = load_task(resolve_task(task), set_ or [])
     if not labels.is_file():

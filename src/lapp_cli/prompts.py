@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from lapp_cli.spec.errors import SpecError, SpecProblem
+from lapp_cli.spec.loader import find_file, read_text
 from lapp_cli.state import StateVar, schema_for
 
 if TYPE_CHECKING:
@@ -67,8 +69,6 @@ def template_name(spec: TaskSpec) -> str:
 def template_path(spec: TaskSpec) -> Path:
     """The template file the task uses (``template_name``): next to the task file, its parent, the cwd, or
     the shipped ``prompts/`` folder."""
-    from lapp_cli.spec.loader import find_file
-
     source = Path(spec.source_file or Path.cwd() / "task.toml")
     found = find_file(template_name(spec), source)
     if found is None:
@@ -274,6 +274,23 @@ def template_problems(raw: str, shown: Collection[str], state: Collection[str] |
     if REQUIRED not in found:
         problems.append((0, f"no {{{{{REQUIRED}}}}} placeholder (required: it lists the data the model sees)"))
     return sorted(problems, key=lambda p: p[0])
+
+
+def problems(spec: TaskSpec, family: Collection[str] | None) -> list[SpecProblem]:
+    """The task's template (``template_name``): found from the task file, and every placeholder rendering
+    would reject, each as ``TEMPLATE:LINE: message`` (``family``: the robot's state names, None: unchecked)."""
+    name = template_name(spec)
+    path = find_file(name, Path(spec.source_file or Path.cwd() / "task.toml"))
+    if path is None:
+        key = "template" if spec.prompt.criteria == "staged" else "adaptive_template"
+        return [SpecProblem(("prompt", key), f"template file {name!r} not found" + (
+            "" if key == "template" else f" (prompt.criteria = 'adaptive' uses {name!r})"))]
+    try:
+        text = read_text(path, "prompt template (Markdown)")
+    except SpecError as exc:
+        return [SpecProblem((), exc.message, exc.file)]
+    return [SpecProblem((), message, f"{path}:{line}" if line else str(path))
+            for line, message in template_problems(text, [v.name for v in spec.state.llm], family)]
 
 
 class PromptBuilder:

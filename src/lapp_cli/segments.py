@@ -31,6 +31,7 @@ import numpy as np
 
 from lapp_cli.pairs import PairSet
 from lapp_cli.registry import Registry, close_match
+from lapp_cli.spec.errors import SpecProblem
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
@@ -387,3 +388,12 @@ def buffer_for(spec: TaskSpec, num_envs: int | None = None, extra_names: Sequenc
     return SegmentBuffer(capture_names(spec) + list(extra_names), num_envs or spec.sim.num_envs,
                          spec.prompt.segment_length, dt=spec.sim.policy_dt, pool_size=spec.prompt.pool_size,
                          seed=spec.sim.seed, meta={"task": spec.task.name}, device=device)
+
+
+def problems(spec: TaskSpec) -> list[SpecProblem]:
+    """``preference.sampling`` names an installed pair selector."""
+    sampling = spec.preference.sampling
+    if sampling in PAIR_SELECTORS:
+        return []
+    return [SpecProblem(("preference", "sampling"), f"unknown pair selector {sampling!r}"
+                        f"{close_match(sampling, PAIR_SELECTORS)}; installed: {', '.join(PAIR_SELECTORS)}")]

@@ -18,7 +18,15 @@ import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from lapp_cli.registry import close_match
+from lapp_cli.spec.errors import SpecProblem
+from lapp_cli.spec.loader import find_file
+from lapp_cli.spec.models import TERMINATION_READS
+
+if TYPE_CHECKING:
+    from lapp_cli.spec.models import TaskSpec
 
 # The legged family's foot labels in the Go2's order: the per-foot metrics' ``foot`` parameter names these.
 FEET = ("FL", "FR", "RL", "RR")
@@ -216,3 +224,115 @@ def schema_for(robot: str = "go2") -> Family:
     from lapp_backends.robots import family_of, resolve_robot
 
     return family_of(resolve_robot(robot))
+
+
+# --- what a task names of the robot's family, checked at load time (``lapp_cli.validate``) ---------------
+
+FREE_SOURCES = ("body_quat", "body_rpy", "body_lin_vel", "body_ang_vel")
+
+
+def family_problems(spec: TaskSpec, robot_file: Path) -> tuple[Family | None, list[SpecProblem]]:
+    """The robot's family (its state schema), or None with the problem noted, and what the ``[sim]`` section
+    names that the robot or its family does not have.  A robot given as a file (``robot = "arm.toml"``) is
+    found like a template (from ``robot_file``, the task file holding the key) and stored as an absolute path."""
+    from lapp_backends.robots import resolve_robot  # why: robots reads family files through this module
+
+    sim = spec.sim
+    problems: list[SpecProblem] = []
+    if sim.robot.endswith(".toml"):
+        found = find_file(sim.robot, robot_file)
+        if found is None:
+            return None, [SpecProblem(("sim", "robot"), f"robot file {sim.robot!r} not found")]
+        sim.robot = str(found)
+    try:
+        robot = resolve_robot(sim.robot)
+        schema = schema_for(sim.robot)
+    except (FileNotFoundError, FamilyFileError, ValueError, KeyError, RuntimeError) as exc:
+        return None, [SpecProblem(("sim", "robot"), str(exc))]
+    joints = set(robot.joint_names) | set(robot.joint_groups)
+    for key in sim.init.default_joint_pos:
+        if key not in joints:
+            problems.append(SpecProblem(("sim", "init", "default_joint_pos", key), f"robot {robot.name!r} has no "
+                                        f"joint or joint group {key!r}{close_match(key, joints)}"))
+    for name in sim.entities:
+        if name not in schema.entities:
+            problems.append(SpecProblem(("sim", "entities", name), f"the {schema.name} family has no entity "
+                                        f"{name!r} (entities: {', '.join(schema.entities) or 'none'})"))
+    built = robot.mjcf is not None or bool(robot.parts)  # the robots whose scene takes objects
+    for name in sim.objects if not built else ():
+        problems.append(SpecProblem(("sim", "objects", name), f"robot {robot.name!r} is built from its "
+                                    "description: objects go into the scene of a robot given as robot.mjcf or "
+                                    "[[part]] tables"))
+    parts = [p.name for p in robot.parts]
+    for name in sim.parts:
+        if name not in parts:
+            problems.append(SpecProblem(("sim", "parts", name), f"robot {robot.name!r} has no part {name!r} "
+                                        f"(parts: {', '.join(parts) or 'none'})"))
+    if schema.base == "fixed":  # the switches (their parameters alone switch nothing on)
+        for name in ("friction", "restitution", "added_mass", "mass_scale", "push_interval_s", "air_start_fraction"):
+            if getattr(sim.randomization, name) not in (None, 0.0):
+                problems.append(SpecProblem(("sim", "randomization", name), f"the {schema.name} family has a "
+                                            "fixed base: domain randomisation and pushes are for floating-base "
+                                            "robots"))
+    for name, needs in TERMINATION_READS.items():  # base_contact (on by default) applies where the family has it
+        value = getattr(sim.termination, name)
+        if name != "base_contact" and value is not None and needs not in schema:
+            problems.append(SpecProblem(("sim", "termination", name), f"the {schema.name} family has no "
+                                        f"{needs!r} to end an episode on"))
+    return schema, problems
+
+
+def reads_problems(loc: tuple[Any, ...], what: str, requires: Iterable[str], family: Family | None,
+                   spec: TaskSpec) -> list[SpecProblem]:
+    """What a reward term or metric (``what``) reads that the family's state, or the task's objects, lack."""
+    if family is None:
+        return []
+    requires = tuple(requires)
+    missing = [n for n in requires if n not in family]
+    out = [SpecProblem(loc, f"{what} reads {', '.join(missing)}, which the {family.name} family's state does not "
+                       "have")] if missing else []
+    return out + [p for n in requires if n in family for p in scene_problems(loc, family[n], spec)]
+
+
+def scene_problems(loc: tuple[Any, ...], var: StateVar, spec: TaskSpec) -> list[SpecProblem]:
+    """A state entry that reads a task's object (``OBJECT:SITE``, or a free object's pose) the task's
+    ``sim.objects`` do not have: found here, before a backend is built."""
+    objects = spec.sim.objects
+    names = [n for n in var.target.replace(">", ",").split(",") if ":" in n] if var.target else []
+    wanted = [(n.partition(":")[0], n.partition(":")[2]) for n in names]
+    if var.source in FREE_SOURCES:
+        wanted.append((var.target, ""))
+    out = []
+    for obj, site in wanted:
+        if obj not in objects:
+            out.append(f"sim.objects has no {obj!r} (objects: {', '.join(objects) or 'none'})")
+        elif site and site != "center" and site not in objects[obj].sites:
+            out.append(f"sim.objects.{obj} has no site {site!r} (sites: {', '.join(objects[obj].sites) or 'none'})")
+        elif not site and objects[obj].fixed:
+            out.append(f"sim.objects.{obj} is fixed; {var.source} reads a free object")
+    return [SpecProblem(loc, f"{var.name} reads {'; '.join(out)}")] if out else []
+
+
+def problems(spec: TaskSpec, family: Family | None) -> list[SpecProblem]:
+    """The state variables the observations, the LLM and the predictor name: in the family, the objects they
+    read in the task, the predictor's components in range.  Nothing is checked without a family."""
+    if family is None:
+        return []
+    named: list[tuple[tuple[Any, ...], str]] = [(("observation", "policy", t.name), t.name)
+                                                for t in spec.observation.policy]
+    named += [(("observation", "critic", t.name), t.name) for t in spec.observation.critic or []]
+    named += [(("state", "llm", v.name), v.name) for v in spec.state.llm]
+    named += [(("state", "predictor", n), n) for n in spec.state.predictor]
+    named += [(("state", "predictor_components", n), n) for n in spec.state.predictor_components]
+    out = [SpecProblem(loc, f"unknown state variable {name!r} for the {family.name} family"
+                       f"{close_match(name, family)}") for loc, name in named if name not in family]
+    out += [p for loc, name in named if name in family for p in scene_problems(loc, family[name], spec)]
+    for name, comps in spec.state.predictor_components.items():
+        if name not in family:
+            continue  # reported above
+        size = family[name].size
+        bad = [c for c in comps if not 0 <= c < size]
+        if bad:
+            out.append(SpecProblem(("state", "predictor_components", name), f"component {bad[0]} out of range "
+                                   f"0..{size - 1}"))
+    return out

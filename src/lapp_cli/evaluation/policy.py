@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import RandomizationSpec, TaskSpec
 from lapp_cli.training.rundir import RunDir, load_runner_state, read_meta
+from lapp_cli.validate import load_task
 
 if TYPE_CHECKING:
     from lapp_cli.env import TaskEnv

@@ -18,7 +18,11 @@ from typing import TYPE_CHECKING
 from lapp_cli.labels.base import LabelBatch, LabelContext, LabelCounts, Labeller, LabellerError
 from lapp_cli.labels.parse import ReplyError, parse_reply
 from lapp_cli.labels.vote import LABEL_TO_Y, majority, to_y
-from lapp_cli.registry import Entry, Registry
+from lapp_cli.prompts import import_litellm
+from lapp_cli.registry import Entry, Registry, close_match
+from lapp_cli.spec.errors import SpecProblem
+from lapp_cli.spec.loader import find_file
+from lapp_cli.spec.secrets import looks_secret
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
@@ -39,7 +43,6 @@ def scripted(spec: TaskSpec, arg: str) -> Labeller:
 def replay(spec: TaskSpec, arg: str) -> Labeller:
     """replay:FILE: the labels of a labelled pairs file, matched by pair id."""
     from lapp_cli.labels.replay import ReplayLabeller
-    from lapp_cli.spec.loader import find_file
 
     source = spec.source_file
     found = find_file(arg, Path(source)) if source else None
@@ -57,6 +60,29 @@ def labeller_entry(labeller: str) -> tuple[Entry, str] | None:
 
 def is_llm(labeller: str) -> bool:
     return labeller_entry(labeller) is None
+
+
+def problems(spec: TaskSpec) -> list[SpecProblem]:
+    """Why litellm could not route ``llm.labeller`` (resolved offline, exactly as a request would).
+    litellm is imported only for an LLM labeller, so validating a scripted task stays fast."""
+    name = spec.llm.labeller
+    if not is_llm(name):
+        return []
+    litellm = import_litellm()
+    provider = spec.llm.extra.get("custom_llm_provider")
+    try:
+        litellm.get_llm_provider(name, custom_llm_provider=provider if isinstance(provider, str) else None,
+                                 api_base=spec.llm.api_base)
+    except Exception:  # litellm raises BadRequestError("LLM Provider NOT provided"); any failure here is fatal later
+        prefix = name.split("/", 1)[0] if "/" in name else ""
+        known = [getattr(p, "value", str(p)) for p in litellm.provider_list]
+        hint = close_match(prefix, known) if prefix else ""
+        shown = "" if looks_secret(name) else f" {name!r}"
+        return [SpecProblem(("llm", "labeller"), f"litellm cannot tell which provider serves{shown}{hint}; write "
+                            "PROVIDER/MODEL (e.g. openai/gpt-4o-mini, anthropic/claude-3-5-haiku-latest, "
+                            "ollama/llama3.1; an OpenAI-compatible server at llm.api_base: openai/MODEL), "
+                            "'scripted' or 'replay:FILE'")]
+    return []
 
 
 def make_labeller(spec: TaskSpec, spent_usd: float = 0.0) -> Labeller:

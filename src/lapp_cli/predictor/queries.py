@@ -25,12 +25,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lapp_cli.registry import Registry
+from lapp_cli.registry import Registry, close_match
+from lapp_cli.spec.errors import SpecProblem
 
 if TYPE_CHECKING:
     from lapp_cli.pairs import PairSet
     from lapp_cli.predictor.reward import PreferenceReward
-    from lapp_cli.spec.models import PreferenceSpec, QuerySpec
+    from lapp_cli.spec.models import PreferenceSpec, QuerySpec, TaskSpec
 
 QUERY_RULES = Registry("query rule")
 
@@ -176,3 +177,12 @@ def planned_pairs(pref: PreferenceSpec, iterations: int) -> int:
     ``stop_after_stable`` may stop asking)."""
     rounds = iterations // pref.relabel_interval
     return pref.initial_pairs + sum(pref.relabel_interval * decayed(pref, r) for r in range(rounds))
+
+
+def problems(spec: TaskSpec) -> list[SpecProblem]:
+    """``preference.queries.rule`` names an installed query rule."""
+    rule = spec.preference.queries.rule
+    if rule in QUERY_RULES:
+        return []
+    return [SpecProblem(("preference", "queries", "rule"), f"unknown query rule {rule!r}"
+                        f"{close_match(rule, QUERY_RULES)}; installed: {', '.join(QUERY_RULES)}")]

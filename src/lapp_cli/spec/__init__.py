@@ -11,7 +11,7 @@ from typing import Any
 
 from lapp_cli.spec.errors import SpecError
 
-_EXPORTS = {"TaskSpec": "models", "dumps_toml": "loader", "find_file": "loader", "load_task": "loader",
+_EXPORTS = {"TaskSpec": "models", "dumps_toml": "loader", "find_file": "loader",
             "resolved_dict": "loader", "schema_rows": "models"}
 
 __all__ = ["SpecError", *sorted(_EXPORTS)]

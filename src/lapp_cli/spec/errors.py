@@ -2,7 +2,9 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 OVERRIDES = "--set"  # the layer name of ``--set KEY=VALUE`` overrides in errors (spec.loader)
 
@@ -54,6 +56,17 @@ class SpecError(Exception):
         if all(new is old for new, old in zip(renamed, self.problems, strict=True)):
             return self
         return SpecError.many(renamed)
+
+
+@dataclass(frozen=True)
+class SpecProblem:
+    """One problem the owner of a name (a registry, the prompt templates, a robot family, a backend) finds in
+    a loaded spec: ``loc`` is the key's place in the task's tables, e.g. ``("sim", "robot")``; the validator
+    names the file that holds it.  ``file``: a problem of another file (a template's line), reported as is."""
+
+    loc: tuple[Any, ...]
+    message: str
+    file: str | None = None
 
 
 def error_line(message: str, console: object | None = None) -> None:

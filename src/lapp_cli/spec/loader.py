@@ -1,4 +1,6 @@
-"""Load a task TOML: parse, follow ``extends``, apply ``--set`` overrides, validate, check names.
+"""Read a task TOML: parse, follow ``extends``, apply the profile and ``--set`` overrides, validate against the
+schema.  The names a task uses (reward terms, metrics, robots, backends, templates...) are checked by their
+owners, composed by ``lapp_cli.validate``: this package imports nothing above it.
 
 Every problem found in one pass is reported (``SpecError.many``), each against the file that holds the key:
 the merged table remembers which layer (grandparent, parent, child, ``--set``) provided each key.
@@ -9,30 +11,27 @@ Named tables (``models.NAMED_TABLES``) merge entry by entry like any table; ``ta
 from __future__ import annotations
 
 import copy
-import importlib.metadata
 import re
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
 from lapp_cli.registry import close_match
 from lapp_cli.spec.errors import OVERRIDES, SpecError
-from lapp_cli.spec.models import EXAMPLES, NAMED_TABLES, TABLE_KEYS, TERMINATION_READS, LlmSpec, TaskSpec, table_entries
+from lapp_cli.spec.models import EXAMPLES, NAMED_TABLES, TABLE_KEYS, TaskSpec, table_entries
+from lapp_cli.spec.profiles import PROFILES
 from lapp_cli.spec.secrets import is_secret_key, looks_secret, redact, shown_value
-
-if TYPE_CHECKING:
-    from lapp_cli.state import Family
+from lapp_cli.tasks import shipped_dir
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-BUILTIN_BACKENDS = ("mujoco", "pybullet", "warp")
 Loc = tuple[Any, ...]
 
 
@@ -253,7 +252,7 @@ def table_problems(layers: Layers, data: dict[str, Any]) -> list[SpecError]:
         for entry_name, entry in list(table.items()):
             loc = (*section.split("."), entry_name)
             where = layers.origin(loc, data)
-            key = _dotted(loc)
+            key = dotted_key(loc)
             if not isinstance(entry, dict):
                 problems.append(SpecError(where, key, f"expected a table, e.g. {EXAMPLES[section]}"))
                 del table[entry_name]  # reported once
@@ -311,7 +310,7 @@ def _named_loc(loc: Loc, data: dict[str, Any]) -> Loc:
 
 # --- error messages -------------------------------------------------------------------------------------
 
-def _dotted(loc: Loc) -> str:
+def dotted_key(loc: Loc) -> str:
     out = ""
     for part in loc:
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
@@ -357,7 +356,7 @@ def _format_validation(exc: ValidationError, where: Callable[[Loc], str], data: 
     seen: set[tuple[str, str]] = set()
     for err in exc.errors():
         loc = _named_loc(tuple(err["loc"]), data) if data is not None else tuple(err["loc"])
-        key = _dotted(loc)
+        key = dotted_key(loc)
         if err["type"] == "extra_forbidden":
             model = _model_at(loc)
             fields = [n for n, f in model.model_fields.items() if not f.exclude] if model else []
@@ -397,8 +396,6 @@ def _exists(path: Path) -> bool:
 def find_file(name: str, spec_file: Path) -> Path | None:
     """Resolve a path named in a task file: next to it, one folder up (the project root), the cwd, or the
     folder of the shipped tasks and prompts (so a task of your own may name ``prompts/plane.md``)."""
-    from lapp_cli.tasks import shipped_dir
-
     try:
         candidate = Path(name).expanduser()
     except RuntimeError:  # ~user that does not exist
@@ -411,255 +408,25 @@ def find_file(name: str, spec_file: Path) -> Path | None:
     return None
 
 
-def known_backends() -> list[str]:
-    names = set(BUILTIN_BACKENDS)
-    for ep in importlib.metadata.entry_points(group="lapp.simulators"):
-        names.add(ep.name)
-    return sorted(names)
-
-
-def labeller_problem(llm: LlmSpec) -> str | None:
-    """Why litellm could not route ``llm.labeller`` (resolved offline, exactly as a request would), or None.
-    litellm is imported only for an LLM labeller, so validating a scripted task stays fast."""
-    from lapp_cli.labels import is_llm
-
-    name = llm.labeller
-    if not is_llm(name):
-        return None
-    from lapp_cli.prompts import import_litellm
-
-    litellm = import_litellm()
-    provider = llm.extra.get("custom_llm_provider")
-    try:
-        litellm.get_llm_provider(name, custom_llm_provider=provider if isinstance(provider, str) else None,
-                                 api_base=llm.api_base)
-    except Exception:  # litellm raises BadRequestError("LLM Provider NOT provided"); any failure here is fatal later
-        prefix = name.split("/", 1)[0] if "/" in name else ""
-        known = [getattr(p, "value", str(p)) for p in litellm.provider_list]
-        hint = close_match(prefix, known) if prefix else ""
-        shown = "" if looks_secret(name) else f" {name!r}"
-        return (f"litellm cannot tell which provider serves{shown}{hint}; write PROVIDER/MODEL (e.g. "
-                "openai/gpt-4o-mini, anthropic/claude-3-5-haiku-latest, ollama/llama3.1; an OpenAI-compatible "
-                "server at llm.api_base: openai/MODEL), 'scripted' or 'replay:FILE'")
-    return None
-
-
-def _robot_family(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | None,
-                  problems: list[tuple[Loc, str]]) -> Family | None:
-    """The robot's family (its state schema), or None with the problem noted.  A robot given as a file
-    (``robot = "arm.toml"``) is found like a template and stored as an absolute path."""
-    from lapp_backends.robots import resolve_robot
-
-    from lapp_cli.state import FamilyFileError, schema_for
-
-    sim = spec.sim
-    if sim.robot.endswith(".toml"):
-        origin = where(("sim", "robot")) if where else str(file)
-        found = find_file(sim.robot, Path(origin) if Path(origin).is_file() else Path(file))
-        if found is None:
-            problems.append((("sim", "robot"), f"robot file {sim.robot!r} not found"))
-            return None
-        sim.robot = str(found)
-    try:
-        robot = resolve_robot(sim.robot)
-        schema = schema_for(sim.robot)
-    except (FileNotFoundError, FamilyFileError, ValueError, KeyError, RuntimeError) as exc:
-        problems.append((("sim", "robot"), str(exc)))
-        return None
-    joints = set(robot.joint_names) | set(robot.joint_groups)
-    for key in sim.init.default_joint_pos:
-        if key not in joints:
-            problems.append((("sim", "init", "default_joint_pos", key), f"robot {robot.name!r} has no joint or "
-                             f"joint group {key!r}{close_match(key, joints)}"))
-    for name in sim.entities:
-        if name not in schema.entities:
-            problems.append((("sim", "entities", name), f"the {schema.name} family has no entity {name!r} "
-                             f"(entities: {', '.join(schema.entities) or 'none'})"))
-    built = robot.mjcf is not None or bool(robot.parts)  # the robots whose scene takes objects
-    for name in sim.objects if not built else ():
-        problems.append((("sim", "objects", name), f"robot {robot.name!r} is built from its description: objects "
-                         "go into the scene of a robot given as robot.mjcf or [[part]] tables"))
-    parts = [p.name for p in robot.parts]
-    for name in sim.parts:
-        if name not in parts:
-            problems.append((("sim", "parts", name), f"robot {robot.name!r} has no part {name!r} (parts: "
-                             f"{', '.join(parts) or 'none'})"))
-    if schema.base == "fixed":  # the switches (their parameters alone switch nothing on)
-        for name in ("friction", "restitution", "added_mass", "mass_scale", "push_interval_s", "air_start_fraction"):
-            if getattr(sim.randomization, name) not in (None, 0.0):
-                problems.append((("sim", "randomization", name), f"the {schema.name} family has a fixed base: "
-                                 "domain randomisation and pushes are for floating-base robots"))
-    for name, needs in TERMINATION_READS.items():  # base_contact (on by default) applies where the family has it
-        value = getattr(sim.termination, name)
-        if name != "base_contact" and value is not None and needs not in schema:
-            problems.append((("sim", "termination", name), f"the {schema.name} family has no {needs!r} to end "
-                             "an episode on"))
-    return schema
-
-
-def _unread(loc: Loc, what: str, requires: tuple[str, ...], schema: Family | None) -> list[tuple[Loc, str]]:
-    """A problem when ``what`` reads state the robot's family does not have."""
-    missing = [n for n in requires if schema is not None and n not in schema]
-    if not missing:
-        return []
-    return [(loc, f"{what} reads {', '.join(missing)}, which the {schema.name} family's state does not have")]  # type: ignore[union-attr]
-
-
-FREE_SOURCES = ("body_quat", "body_rpy", "body_lin_vel", "body_ang_vel")
-
-
-def _scene_problems(loc: Loc, var: Any, spec: TaskSpec) -> list[tuple[Loc, str]]:
-    """A state entry that reads a task's object (``OBJECT:SITE``, or a free object's pose) the task's
-    ``sim.objects`` do not have: found here, before a backend is built."""
-    objects = spec.sim.objects
-    names = [n for n in var.target.replace(">", ",").split(",") if ":" in n] if var.target else []
-    wanted = [(n.partition(":")[0], n.partition(":")[2]) for n in names]
-    if var.source in FREE_SOURCES:
-        wanted.append((var.target, ""))
-    out = []
-    for obj, site in wanted:
-        if obj not in objects:
-            out.append(f"sim.objects has no {obj!r} (objects: {', '.join(objects) or 'none'})")
-        elif site and site != "center" and site not in objects[obj].sites:
-            out.append(f"sim.objects.{obj} has no site {site!r} (sites: {', '.join(objects[obj].sites) or 'none'})")
-        elif not site and objects[obj].fixed:
-            out.append(f"sim.objects.{obj} is fixed; {var.source} reads a free object")
-    return [(loc, f"{var.name} reads {'; '.join(out)}")] if out else []
-
-
-def check_names(spec: TaskSpec, file: Path | str, where: Callable[[Loc], str] | None = None) -> None:
-    """Names that pydantic cannot check: backends, reward terms, state variables, metrics, files, the prompt
-    template's placeholders, the LLM provider.  Every problem is collected; raises ``SpecError.many``."""
-    from lapp_cli.metrics import METRICS
-    from lapp_cli.rewards import REWARD_TERMS
-    from lapp_cli.segments import PAIR_SELECTORS
-
-    problems: list[tuple[Loc, str]] = []
-    extra: list[SpecError] = []  # problems of other files (the template), already complete
-    schema = _robot_family(spec, file, where, problems)
-    known_state: Mapping[str, Any] = schema if schema is not None else {}
-    sampling = spec.preference.sampling
-    if sampling not in PAIR_SELECTORS:
-        problems.append((("preference", "sampling"), f"unknown pair selector {sampling!r}"
-                         f"{close_match(sampling, PAIR_SELECTORS)}; installed: {', '.join(PAIR_SELECTORS)}"))
-    from lapp_cli.predictor.queries import QUERY_RULES
-
-    rule = spec.preference.queries.rule
-    if rule not in QUERY_RULES:
-        problems.append((("preference", "queries", "rule"), f"unknown query rule {rule!r}"
-                         f"{close_match(rule, QUERY_RULES)}; installed: {', '.join(QUERY_RULES)}"))
-    backends = known_backends()
-    if spec.sim.backend not in backends:
-        problems.append((("sim", "backend"), f"unknown backend {spec.sim.backend!r}"
-                         f"{close_match(spec.sim.backend, backends)}; installed: {', '.join(backends)}"))
-    elif spec.sim.backend in ("pybullet", "warp"):  # what a backend cannot build is a spec error, not a crash
-        import importlib
-
-        support = importlib.import_module(f"lapp_backends.{spec.sim.backend}.support")
-        try:
-            support.check_supported(spec.sim, file)
-        except SpecError as exc:
-            problems += [(_loc(p.key or "sim"), p.message) for p in exc.problems]
-    for name, term in spec.reward.items():
-        if name not in REWARD_TERMS:
-            problems.append((("reward", name), f"unknown reward term{close_match(name, REWARD_TERMS)}"))
-            continue
-        try:
-            REWARD_TERMS.get(name).resolve_params(term.params)
-        except ValueError as exc:
-            problems.append((("reward", name), str(exc)))
-        problems += _unread(("reward", name), f"reward term {name!r}", REWARD_TERMS.get(name).requires, schema)
-        problems += [p for n in REWARD_TERMS.get(name).requires if n in known_state
-                     for p in _scene_problems(("reward", name), known_state[n], spec)]
-    state_lists: list[tuple[Loc, str]] = [(("observation", "policy", t.name), t.name)
-                                          for t in spec.observation.policy]
-    state_lists += [(("observation", "critic", t.name), t.name) for t in spec.observation.critic or []]
-    state_lists += [(("state", "llm", v.name), v.name) for v in spec.state.llm]
-    state_lists += [(("state", "predictor", n), n) for n in spec.state.predictor]
-    state_lists += [(("state", "predictor_components", n), n) for n in spec.state.predictor_components]
-    for loc, name in state_lists if schema is not None else ():
-        if name not in known_state:
-            family = f" for the {schema.name} family" if schema is not None else ""
-            problems.append((loc, f"unknown state variable {name!r}{family}{close_match(name, known_state)}"))
-    for loc, name in state_lists if schema is not None else ():
-        if name in known_state:
-            problems += _scene_problems(loc, known_state[name], spec)
-    for name, comps in spec.state.predictor_components.items():
-        if name not in known_state:
-            continue  # reported above
-        size = known_state[name].size
-        bad = [c for c in comps if not 0 <= c < size]
-        if bad:
-            problems.append((("state", "predictor_components", name), f"component {bad[0]} out of range "
-                             f"0..{size - 1}"))
-    metric_uses = [(("teacher", "criteria", crit.name, key), metric, params) for crit in spec.teacher.criteria
-                   for key, metric, params in (("metric", crit.metric, crit.params),
-                                               ("gate", crit.gate, crit.gate_params))]
-    if spec.eval.success is not None:
-        metric_uses += [(("eval", "success", "conditions", name, "metric"), cond.metric or name, cond.params)
-                        for name, cond in spec.eval.success.conditions.items() if cond.enabled]
-    for loc, metric, params in metric_uses:
-        if metric is None:
-            continue
-        if metric not in METRICS:
-            problems.append((loc, f"unknown metric {metric!r}{close_match(metric, METRICS)}"))
-            continue
-        try:
-            METRICS.get(metric).resolve_params(params)
-        except ValueError as exc:
-            problems.append((loc, str(exc)))
-        problems += _unread(loc, f"metric {metric!r}", METRICS.get(metric).requires, schema)
-        problems += [p for n in METRICS.get(metric).requires if n in known_state
-                     for p in _scene_problems(loc, known_state[n], spec)]
-    from lapp_cli.prompts import template_name
-
-    name = template_name(spec)
-    template = find_file(name, Path(file))
-    if template is None:
-        key = "template" if spec.prompt.criteria == "staged" else "adaptive_template"
-        problems.append((("prompt", key), f"template file {name!r} not found" + (
-            "" if key == "template" else f" (prompt.criteria = 'adaptive' uses {name!r})")))
-    else:
-        extra += _template_problems(template, spec, schema)
-    reason = labeller_problem(spec.llm)
-    if reason:
-        problems.append((("llm", "labeller"), reason))
-    where = where or (lambda loc: str(file))
-    errors = [SpecError(where(loc), _dotted(loc), message) for loc, message in problems] + extra
-    if errors:
-        raise SpecError.many(errors)
-
-
 def _profile_layer(data: dict[str, Any]) -> dict[str, Any]:
     """The table of ``task.profile`` (empty for none or an unknown one: pydantic names the bad value)."""
-    from lapp_cli.spec.profiles import PROFILES
-
     task = data.get("task")
     name = task.get("profile") if isinstance(task, dict) else None
     return copy.deepcopy(PROFILES[name]) if isinstance(name, str) and name in PROFILES else {}
 
 
-def _template_problems(path: Path, spec: TaskSpec, schema: Mapping[str, Any] | None) -> list[SpecError]:
-    """The template's placeholder problems, each as ``TEMPLATE:LINE: message``."""
-    from lapp_cli.prompts import template_problems
+@dataclass
+class Loaded:
+    """A task read and validated against the schema; its names are not checked yet (``lapp_cli.validate``)."""
 
-    try:
-        text = read_text(path, "prompt template (Markdown)")
-    except SpecError as exc:
-        return [exc]
-    return [SpecError(f"{path}:{line}" if line else path, None, message)
-            for line, message in template_problems(text, [v.name for v in spec.state.llm], schema)]
+    spec: TaskSpec
+    where: Callable[[Loc], str]  # the file (layer) that holds the key at a location
+    problems: list[SpecError]  # bad --set items and named-table problems, reported with those of the names
 
 
-TRUST_PLUGINS_ENV = "LAPP_TRUST_PLUGINS"
-
-
-def load_task(path: str | Path, overrides: list[str] | None = None, *, from_run: bool = False) -> TaskSpec:
-    """Parse, merge ``extends``, apply ``--set`` overrides, validate. Raises ``SpecError`` (all problems).
-
-    ``from_run``: ``path`` is a run folder's ``spec.toml``.  Run folders are shared and untrusted, so the
-    Python plug-ins such a spec names are imported only when the user says so (``LAPP_TRUST_PLUGINS=1``)."""
-    path = Path(path)
+def read_spec(path: Path, overrides: list[str] | None = None) -> Loaded:
+    """Parse, merge ``extends``, the profile and ``--set`` overrides, validate against the schema.  Raises
+    ``SpecError`` (every problem found so far) when the schema rejects the tables."""
     problems: list[SpecError] = []  # bad --set items, reported with whatever else is wrong
     try:
         layers = load_layers(path)
@@ -679,34 +446,7 @@ def load_task(path: str | Path, overrides: list[str] | None = None, *, from_run:
     except RecursionError:  # a table nested thousands deep
         raise SpecError(path, None, "nested too deeply") from None
     spec = spec.model_copy(update={"source_file": path.resolve()})  # a field no file may set: not validated
-    if spec.task.plugins:  # before the names are checked: plug-ins add reward terms, metrics, ...
-        plugin_problems: list[SpecError] = []
-        _load_plugins(spec, path, from_run, plugin_problems)
-        if plugin_problems:  # the names they would have defined cannot be checked: say only what failed
-            raise SpecError.many([*problems, *plugin_problems])
-    try:
-        check_names(spec, path, lambda loc: layers.origin(loc, data))
-    except SpecError as exc:
-        problems.append(exc)
-    if problems:
-        raise SpecError.many(problems)
-    return spec
-
-
-def _load_plugins(spec: TaskSpec, path: Path, from_run: bool, problems: list[SpecError]) -> None:
-    import os
-
-    from lapp_cli.plugins import load_task_plugins
-
-    if from_run and os.environ.get(TRUST_PLUGINS_ENV) != "1":
-        problems.append(SpecError(path, "task.plugins", f"this run's spec imports Python plug-ins "
-                                  f"({', '.join(spec.task.plugins)}); lapp runs no code named by a run folder "
-                                  f"unless you trust it: check the files, then set {TRUST_PLUGINS_ENV}=1"))
-        return
-    try:  # absolute paths, so a run's saved spec finds them from anywhere (eval, resume)
-        spec.task.plugins = [str(p) for p in load_task_plugins(spec.task.plugins, path)]
-    except SpecError as exc:
-        problems.append(exc)
+    return Loaded(spec, lambda loc: layers.origin(loc, data), problems)
 
 
 def resolved_dict(spec: TaskSpec) -> dict[str, Any]:

@@ -624,6 +624,14 @@ class TaskSpec(Strict):
         """A file that says ``source_file = ...`` gets the unknown-key error of any other stray key."""
         raise PydanticCustomError("extra_forbidden", "Extra inputs are not permitted")
 
+    def __eq__(self, other: object) -> bool:
+        """Same tables, wherever each was loaded from."""
+        if not isinstance(other, TaskSpec):
+            return NotImplemented
+        return self.model_dump() == other.model_dump()
+
+    __hash__ = None  # type: ignore[assignment]
+
 
 # --- the schema, for `lapp tasks schema` ------------------------------------------------------------------
 

@@ -42,8 +42,8 @@ def spec_digest(task_spec: TaskSpec) -> str:
 def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
     """Each trial's spec resolves (task found, every override valid); the warm-start source exists and fits.
     Each trial gets its spec's digest, so a trial trained before its task file changed is not mixed in."""
-    from lapp_cli.spec import load_task
     from lapp_cli.tasks import resolve_task
+    from lapp_cli.validate import load_task
 
     problems: list[SpecError] = []
     digests: dict[tuple[str, str], str | None] = {}  # None: the cell's spec did not resolve

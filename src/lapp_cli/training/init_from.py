@@ -44,7 +44,7 @@ def split_source(value: str) -> tuple[str, str]:
 
 def find_source(value: str, root: str | Path = "runs") -> InitSource:
     """The run and complete checkpoint ``value`` names (``latest`` as a run: the newest under ``root``)."""
-    from lapp_cli.spec import load_task
+    from lapp_cli.validate import load_task
 
     run_text, which = split_source(value)
     try:

@@ -13,11 +13,12 @@ from pathlib import Path
 from rich.console import Console
 
 from lapp_cli.io import check_writable
-from lapp_cli.spec import SpecError, dumps_toml, find_file, load_task
+from lapp_cli.spec import SpecError, dumps_toml, find_file
 from lapp_cli.spec.errors import error_line
 from lapp_cli.spec.models import TaskSpec
 from lapp_cli.training.logger import check_logger_ready
 from lapp_cli.training.rundir import RunDir, read_meta
+from lapp_cli.validate import load_task
 
 
 def _new_run(spec: TaskSpec) -> RunDir:
