@@ -21,7 +21,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.errors import SpecError, error_line
 
 BLOCK = re.compile(r"^<!-- lapp report (?P<args>[^\n]*?) -->\n(?P<body>.*?)^<!-- end lapp report -->$",
                    re.MULTILINE | re.DOTALL)
@@ -155,9 +155,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                       if changed else ""))
         return 0
     except SpecError as exc:
-        from lapp_cli.cli import print_error
-
-        print_error(exc)
+        for line in exc.lines():  # as the CLI prints them
+            error_line(line)
         return 2
 
 
