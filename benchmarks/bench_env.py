@@ -31,7 +31,7 @@ from lapp_backends.mujoco import MujocoBackend
 from mujoco import batch as mj_batch
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 
 PLANE = Path(__file__).resolve().parents[1] / "tasks" / "plane.toml"
 HANDS = PLANE.with_name("hand_over.toml")

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 
 PLANE = Path(__file__).resolve().parents[1] / "tasks" / "plane.toml"
 

@@ -33,8 +33,9 @@ from lapp_cli.labels.commands import estimate_bill
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import PromptBuilder, Style, count_tokens
-from lapp_cli.spec import TaskSpec, load_task
+from lapp_cli.spec import TaskSpec
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 

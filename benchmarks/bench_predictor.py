@@ -273,8 +273,8 @@ def teacher_pairs(n_pairs: int, seed: int, num_envs: int = 64) -> tuple[np.ndarr
     from lapp_cli.env import TaskEnv
     from lapp_cli.labels.scripted import ScriptedLabeller
     from lapp_cli.segments import buffer_for
-    from lapp_cli.spec import load_task
     from lapp_cli.training.preference import SegmentListener
+    from lapp_cli.validate import load_task
 
     spec = load_task(HISTORY_TASK, [f"sim.num_envs={num_envs}", f"sim.seed={seed}"])
     env = TaskEnv(spec, obs_noise=False)

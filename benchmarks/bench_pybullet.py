@@ -25,7 +25,7 @@ from lapp_backends.pybullet import PybulletBackend
 from lapp_backends.pybullet.backend import MAX_ROBOTS_PER_CLIENT
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTION_STD = 0.5  # policy-like jitter around the default pose

@@ -26,7 +26,7 @@ from lapp_cli.pairs import PairSet
 from lapp_cli.predictor import fit_pairs
 from lapp_cli.predictor.features import FeatureLayout
 from lapp_cli.predictor.fitting import preference_accuracy
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 
 
 def next_round(run: Path, train: int, test: int) -> tuple[PairSet, PairSet]:

@@ -26,9 +26,9 @@ import torch
 
 from lapp_cli.labels import make_labeller
 from lapp_cli.predictor import apply_preset, fit_pairs
-from lapp_cli.spec import load_task
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
+from lapp_cli.validate import load_task
 
 PLANE = Path(__file__).resolve().parents[1] / "tasks" / "plane.toml"
 

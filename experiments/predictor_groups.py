@@ -27,7 +27,7 @@ from lapp_cli.metrics.library import compute
 from lapp_cli.pairs import PairSet
 from lapp_cli.predictor.reward import PreferenceReward
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.spec.loader import load_task
+from lapp_cli.validate import load_task
 
 COMPARE = {">": operator.gt, "<": operator.lt, ">=": operator.ge, "<=": operator.le}
 
