@@ -21,8 +21,11 @@ import torch
 from lapp_backends.base import StepResult
 from lapp_backends.robots import default_joint_angles
 from lapp_backends.rotations import flip_rpy, from_pitch, gravity_in_body, namespace, rotate, rotate_inverse, rpy
+from lapp_backends.streams import EnvStreams
+from lapp_backends.terrain import build_terrain
 
 from lapp_cli.spec.models import TERMINATION_READS
+from lapp_cli.state import schema_for
 
 if TYPE_CHECKING:
     from lapp_backends.robots import Robot
@@ -368,11 +371,6 @@ class BackendCore:
 
     def _setup_core(self, sim: SimSpec, robot: Robot, reads: Collection[str] | None = None) -> None:
         """``reads``: the entries the task reads (None: all); the state holds those and what they need."""
-        from lapp_backends.streams import EnvStreams
-        from lapp_backends.terrain import build_terrain
-
-        from lapp_cli.state import schema_for
-
         self.sim, self.robot = sim, robot
         self.family = schema_for(sim.robot)
         self._kept = self.family.closure(reads)

@@ -50,11 +50,11 @@ class MujocoBackend(BackendCore):
     def __new__(cls, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> MujocoBackend:
         robot = resolve_robot(sim.robot) if cls is MujocoBackend else None
         if robot is not None and robot.parts:
-            from lapp_backends.mujoco.parts import PartsBackend
+            from lapp_backends.mujoco.parts import PartsBackend  # why: it subclasses this class (a cycle)
 
             return super().__new__(PartsBackend)
         if robot is not None and robot.mjcf is not None:
-            from lapp_backends.mujoco.articulated import ArticulatedBackend
+            from lapp_backends.mujoco.articulated import ArticulatedBackend  # why: it subclasses this class
 
             return super().__new__(ArticulatedBackend)
         return super().__new__(cls)

@@ -15,7 +15,7 @@ __all__ = ["PybulletBackend", "check_supported"]
 
 def __getattr__(name: str) -> Any:
     if name == "PybulletBackend":
-        from lapp_backends.pybullet.backend import PybulletBackend
+        from lapp_backends.pybullet.backend import PybulletBackend  # why: torch and pybullet load with the class
 
         return PybulletBackend
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

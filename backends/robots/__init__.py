@@ -348,13 +348,6 @@ def family_file(robot: Robot) -> Path:
                             f"(built-in families: {', '.join(known)})")
 
 
-def family_of(robot: Robot) -> Any:  # lapp_cli.state.Family
-    """The robot's family, its shapes resolved against this robot's joints and feet."""
-    from lapp_cli.state import load_family
-
-    return load_family(family_file(robot), robot.groups)
-
-
-__all__ = ["Body", "ContactParams", "Geom", "Joint", "Mount", "Part", "PartModel", "Robot", "family_file", "family_of",
+__all__ = ["Body", "ContactParams", "Geom", "Joint", "Mount", "Part", "PartModel", "Robot", "family_file",
            "load_robot",
            "resolve_robot"]

@@ -15,7 +15,7 @@ __all__ = ["WarpBackend", "check_supported"]
 
 def __getattr__(name: str) -> Any:
     if name == "WarpBackend":
-        from lapp_backends.warp.backend import WarpBackend
+        from lapp_backends.warp.backend import WarpBackend  # why: torch, mujoco and warp load with the class
 
         return WarpBackend
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -16,7 +16,9 @@ import typer
 from typer.core import TyperArgument, TyperCommand, TyperGroup, TyperOption
 
 from lapp_cli import __version__
+from lapp_cli.io import check_writable
 from lapp_cli.spec.errors import SpecError, error_line
+from lapp_cli.tasks import find_tasks, resolve_task
 
 # --- help as a Click user reads it ------------------------------------------------------------------------
 # Typer prints Python types beside every parameter (`--seed <int>`, `--json <bool>`, `{run}` in the usage
@@ -116,6 +118,12 @@ def _console(stderr: bool = False):  # rich is imported lazily
     return Console(stderr=stderr, highlight=False)
 
 
+def _commands() -> Any:
+    from lapp_cli import commands  # why: `lapp --help` imports neither pydantic's models nor numpy
+
+    return commands
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"lapp {__version__}")
@@ -139,8 +147,7 @@ def tasks_list() -> None:
     from rich.table import Table
     from rich.text import Text
 
-    from lapp_cli.spec.loader import load_raw
-    from lapp_cli.tasks import find_tasks
+    cmd = _commands()
 
     table = Table("task", "source")
     table.add_column("file", overflow="fold")  # folded over lines, never cut: it is what you would open
@@ -148,7 +155,7 @@ def tasks_list() -> None:
     table.add_column("description")
     for task in find_tasks().values():
         try:
-            raw = load_raw(task.path)
+            raw = cmd.load_raw(task.path)
         except SpecError as exc:  # one bad file is shown in its row; the others are still listed
             terrain, description = "?", f"cannot read: {exc.message}"
         else:
@@ -169,13 +176,11 @@ def tasks_show(
     set_: Annotated[list[str] | None, typer.Option("--set", metavar=_KV, help=_SET_HELP)] = None,
 ) -> None:
     """Show a task: a summary, or the resolved spec that a run would save."""
-    from lapp_cli.spec import dumps_toml
-    from lapp_cli.tasks import resolve_task
-    from lapp_cli.validate import load_task
+    cmd = _commands()
 
-    spec = load_task(resolve_task(task), set_ or [])
+    spec = cmd.load_task(resolve_task(task), set_ or [])
     if resolved:
-        typer.echo(dumps_toml(spec), nl=False)
+        typer.echo(cmd.dumps_toml(spec), nl=False)
         return
     from rich.table import Table
 
@@ -205,14 +210,14 @@ def tasks_schema(
     from rich.table import Table
     from rich.text import Text
 
-    from lapp_cli.spec.models import schema_rows
+    cmd = _commands()
 
-    rows = schema_rows()
+    rows = cmd.schema_rows()
     if section:
         prefix = section.strip(".")
         rows = [r for r in rows if r[0] == prefix or r[0].startswith(prefix + ".")]
         if not rows:
-            tops = sorted({r[0].split(".")[0] for r in schema_rows()})
+            tops = sorted({r[0].split(".")[0] for r in cmd.schema_rows()})
             raise SpecError(None, "SECTION", f"no key under {section!r}; sections: {', '.join(tops)}")
     console = _console()
     key_width = min(44, max(len(r[0]) for r in rows))
@@ -238,12 +243,12 @@ def tasks_validate(
     files: Annotated[list[Path], typer.Argument(metavar="FILE", help="Task TOML files.")],
 ) -> None:
     """Validate task files; exit 2 if any has a problem, naming the file and dotted key of each."""
-    from lapp_cli.validate import load_task
+    cmd = _commands()
 
     bad = 0
     for path in files:
         try:
-            load_task(path)
+            cmd.load_task(path)
         except SpecError as exc:
             print_error(exc)
             bad += 1
@@ -289,10 +294,10 @@ def train(
          ("--device", "train.device", device), ("--run-dir", "train.run_dir", run_dir),
          ("--init-from", "train.init_from", init_from),
          ("--no-preference", "preference.enabled", False if no_preference else None)])
-    from lapp_cli.training.run import run_training
+    cmd = _commands()
 
     with _naming_flags(flags):
-        code = run_training(task, overrides, resume, _console())
+        code = cmd.run_training(task, overrides, resume, _console())
     raise typer.Exit(code)
 
 
@@ -317,44 +322,36 @@ def label(
     Exit codes: 0 labels written; 1 no pair got a usable label (nothing written, the reason on one line);
     2 bad input (task, pairs file, --out, cache, API key or model rejected); 3 budget cap hit with
     llm.on_budget = "stop" (what was labelled is written)."""
-    from lapp_cli.tasks import resolve_task
-    from lapp_cli.validate import load_task
+    cmd = _commands()
 
     overrides, flags = _overrides([("--paper", "task.profile", "paper" if paper else None)], set_,
                                   [("--llm", "llm.labeller", llm or None)])
     with _naming_flags(flags):
-        spec = load_task(resolve_task(task), overrides)
+        spec = cmd.load_task(resolve_task(task), overrides)
     if segments is not None and not segments.is_file():
         raise SpecError(segments, "--segments", "file not found")
     console = _console()
     if dry_run:
-        from lapp_cli.labels.commands import run_label_dry_run
-
-        _pairs_file_errors(lambda: run_label_dry_run(spec, segments, console), segments)
+        _pairs_file_errors(lambda: cmd.run_label_dry_run(spec, segments, console), segments)
         return
     if collect is not None:
         if out is None or collect < 1:
             raise SpecError(None, "--collect", "give a positive number of pairs and --out FILE")
         from rich.text import Text
 
-        from lapp_cli.io import check_writable
-        from lapp_cli.labels.commands import rollout_pairs
-
         check_writable(out, "--out")  # before the rollout
-        pairs = rollout_pairs(spec, collect)
+        pairs = cmd.rollout_pairs(spec, collect)
         _write_or_fail(lambda: pairs.save(out), out, "the pairs")
         console.print(Text(f"saved {len(pairs)} unlabelled pairs to {out}"), soft_wrap=True)
         return
     if segments is None or out is None:
         raise SpecError(None, "--segments/--out", "give --segments FILE and --out FILE (or --dry-run, --collect N)")
-    from lapp_cli.labels import LabellerError
-    from lapp_cli.labels.commands import LabellingFailed, run_label
 
     try:
-        batch = _pairs_file_errors(lambda: run_label(spec, segments, out, console), segments)
-    except LabellerError as exc:  # a missing or rejected key, an unknown model: fix a setting, no retry helps
+        batch = _pairs_file_errors(lambda: cmd.run_label(spec, segments, out, console), segments)
+    except cmd.LabellerError as exc:  # a missing or rejected key, an unknown model: fix a setting, no retry helps
         raise SpecError(spec.source_file, exc.key, str(exc)) from None
-    except LabellingFailed as exc:
+    except cmd.LabellingFailed as exc:
         error_line(str(exc))
         raise typer.Exit(1) from None
     if batch.budget_hit and spec.llm.on_budget == "stop":
@@ -374,15 +371,13 @@ def fit(
                                              help="Seed of the member initialisations and the split.")] = None,
 ) -> None:
     """Fit the preference-predictor ensemble on a saved labelled dataset and print the member table."""
-    from lapp_cli.tasks import resolve_task
-    from lapp_cli.validate import load_task
+    cmd = _commands()
 
-    spec = load_task(resolve_task(task), set_ or [])
+    spec = cmd.load_task(resolve_task(task), set_ or [])
     if not labels.is_file():
         raise SpecError(labels, "--labels", "file not found")
-    from lapp_cli.predictor.fit_command import run_fit
 
-    _pairs_file_errors(lambda: run_fit(spec, labels, out, _console(), seed=seed), labels)
+    _pairs_file_errors(lambda: cmd.run_fit(spec, labels, out, _console(), seed=seed), labels)
 
 
 def _pairs_file_errors(call, path: Path | None):
@@ -467,10 +462,10 @@ def eval_(
                                                    help="Override KEY=VALUE of the run's spec; repeatable.")] = None,
 ) -> None:
     """Evaluate a checkpoint: deterministic policy, fixed command, metrics with mean and spread over episodes."""
-    from lapp_cli.evaluation.commands import run_eval
+    cmd = _commands()
 
-    raise typer.Exit(run_eval(run, metric, _console(), checkpoint=checkpoint, episodes=episodes, command=command,
-                              json_out=json_out, randomize=randomize, overrides=set_ or []))
+    raise typer.Exit(cmd.run_eval(run, metric, _console(), checkpoint=checkpoint, episodes=episodes, command=command,
+                                  json_out=json_out, randomize=randomize, overrides=set_ or []))
 
 
 @app.command()
@@ -484,10 +479,10 @@ def compare(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else.")] = False,
 ) -> None:
     """Evaluate several runs on the same metric: one row per run (a sweep summary)."""
-    from lapp_cli.evaluation.commands import run_compare
+    cmd = _commands()
 
-    raise typer.Exit(run_compare(runs, metric, _console(), checkpoint=checkpoint, episodes=episodes,
-                                 command=command, json_out=json_out))
+    raise typer.Exit(cmd.run_compare(runs, metric, _console(), checkpoint=checkpoint, episodes=episodes,
+                                     command=command, json_out=json_out))
 
 
 @app.command()
@@ -511,10 +506,10 @@ def sweep(
                                              "trial ids; the others wait for a later run.")] = None,
 ) -> None:
     """Train and evaluate every trial of a sweep: locally in a process pool or on a Ray cluster; resumable."""
-    from lapp_cli.sweep.commands import run_sweep
+    cmd = _commands()
 
-    raise typer.Exit(run_sweep(file, _console(), folder=dir_, ray=ray, parallel=parallel, dry_run=dry_run,
-                               overrides=set_ or [], only=only))
+    raise typer.Exit(cmd.run_sweep(file, _console(), folder=dir_, ray=ray, parallel=parallel, dry_run=dry_run,
+                                   overrides=set_ or [], only=only))
 
 
 @app.command()
@@ -532,10 +527,10 @@ def report(
                                               "evaluated checkpoints.")] = False,
 ) -> None:
     """Tables over seeds (mean ± std per task x setting, time to criterion) and seed-band curves."""
-    from lapp_cli.sweep.commands import run_report
+    cmd = _commands()
 
-    raise typer.Exit(run_report(sweeps, _console(), json_out=json_out, out=out, metric=metric,
-                                markdown_out=markdown_out, checkpoints=checkpoints))
+    raise typer.Exit(cmd.run_report(sweeps, _console(), json_out=json_out, out=out, metric=metric,
+                                    markdown_out=markdown_out, checkpoints=checkpoints))
 
 
 @app.command()
@@ -557,10 +552,10 @@ def play(
                                                    help="Override KEY=VALUE of the run's spec; repeatable.")] = None,
 ) -> None:
     """Render the policy offscreen (EGL or OSMesa, no display) with a camera following the robot."""
-    from lapp_cli.evaluation.commands import run_play
+    cmd = _commands()
 
-    raise typer.Exit(run_play(run, _console(), checkpoint=checkpoint, video=video, frames=frames, seconds=seconds,
-                              command=command, fps=fps, width=width, height=height, overrides=set_ or []))
+    raise typer.Exit(cmd.run_play(run, _console(), checkpoint=checkpoint, video=video, frames=frames, seconds=seconds,
+                                  command=command, fps=fps, width=width, height=height, overrides=set_ or []))
 
 
 @app.command()
@@ -576,10 +571,10 @@ def plot(
                                                    help="Override KEY=VALUE of the run's spec; repeatable.")] = None,
 ) -> None:
     """PNGs: gait diagram, base height and pitch over an episode, learning curves from TensorBoard."""
-    from lapp_cli.evaluation.commands import run_plot
+    cmd = _commands()
 
-    raise typer.Exit(run_plot(run, _console(), out=out, checkpoint=checkpoint, command=command, seconds=seconds,
-                              overrides=set_ or []))
+    raise typer.Exit(cmd.run_plot(run, _console(), out=out, checkpoint=checkpoint, command=command, seconds=seconds,
+                                  overrides=set_ or []))
 
 
 @app.command()
@@ -591,9 +586,9 @@ def export(
     checkpoint: Annotated[str, typer.Option(metavar="N|latest", help=_CKPT_HELP)] = "latest",
 ) -> None:
     """Export the actor (with observation normalisation, any batch size) and a JSON for deployment."""
-    from lapp_cli.evaluation.commands import run_export
+    cmd = _commands()
 
-    raise typer.Exit(run_export(run, format_, _console(), out=out, checkpoint=checkpoint))
+    raise typer.Exit(cmd.run_export(run, format_, _console(), out=out, checkpoint=checkpoint))
 
 
 def print_error(exc: SpecError) -> None:

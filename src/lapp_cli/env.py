@@ -19,8 +19,14 @@ from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
+from lapp_backends import load_backend_class
+
 from lapp_cli.observations import ObservationBuilder
+from lapp_cli.rewards import REWARD_TERMS
 from lapp_cli.rewards.compose import RewardComposer
+from lapp_cli.segments import capture_names
+from lapp_cli.spec.models import TERMINATION_READS
+from lapp_cli.state import schema_for
 
 if TYPE_CHECKING:
     import torch
@@ -32,11 +38,6 @@ if TYPE_CHECKING:
 def task_reads(spec: TaskSpec) -> list[str]:
     """Every state entry a training run of ``spec`` reads: observations, env-reward terms, the LLM's and
     the predictor's variables, the scripted teacher's metrics, the terminations and the action."""
-    from lapp_cli.rewards import REWARD_TERMS
-    from lapp_cli.segments import capture_names
-    from lapp_cli.spec.models import TERMINATION_READS
-    from lapp_cli.state import schema_for
-
     obs = spec.observation
     names = [t.name for t in (*obs.policy, *(obs.critic or []))] + capture_names(spec)
     for term in spec.reward:
@@ -82,10 +83,6 @@ class TaskEnv:
         ``reads``: the state entries the backend keeps and fills (``task_reads(spec)`` for training; None:
         all of the robot family's, as evaluation wants)."""
         import torch
-        from lapp_backends import load_backend_class
-
-        from lapp_cli.state import schema_for
-
         self.spec = spec
         self.schema = schema_for(spec.sim.robot)  # the robot family's named state
         factory = backend_factory or load_backend_class(spec.sim.backend)

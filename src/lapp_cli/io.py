@@ -8,6 +8,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
+from lapp_cli.spec.errors import SpecError
+
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
     """Write through ``write(fileobj)`` to a temporary file in the same folder, fsync, then rename."""
@@ -44,8 +46,6 @@ def read_json(path: str | Path, what: str) -> dict:
     """A JSON object from ``path``; a missing, truncated, non-UTF-8 or non-object file is a SpecError."""
     import json
 
-    from lapp_cli.spec.errors import SpecError
-
     path = Path(path)
     try:
         value = json.loads(path.read_text(encoding="utf-8"))
@@ -66,8 +66,6 @@ def load_tensors(path: str | Path, what: str, map_location: str = "cpu") -> dict
     import zipfile
 
     import torch
-
-    from lapp_cli.spec.errors import SpecError
 
     path = Path(path)
     if not path.is_file():
@@ -90,8 +88,6 @@ def check_writable(path: str | Path, key: str, directory: bool = False) -> Path:
     """Fail early (before rendering, labelling or training) when ``path`` cannot be written.
 
     ``directory``: ``path`` is a folder to create or fill; else a file whose parent folder is created."""
-    from lapp_cli.spec.errors import SpecError
-
     path = Path(path).expanduser()
     folder = path if directory else path.parent
     if not directory and path.is_dir():

@@ -72,7 +72,7 @@ class Registry:
         """Import the installed plug-ins of this registry's group, once."""
         if not self._plugins_loaded:
             self._plugins_loaded = True
-            from lapp_cli.plugins import load_entry_points
+            from lapp_cli.plugins import load_entry_points  # why: plugins imports this module (a cycle)
 
             load_entry_points(self)
 

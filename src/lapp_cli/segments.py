@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lapp_cli.metrics import METRICS
 from lapp_cli.pairs import PairSet
 from lapp_cli.registry import Registry, close_match
 from lapp_cli.spec.errors import SpecProblem
@@ -138,8 +139,6 @@ class _TorchRecords:
 def capture_names(spec: TaskSpec) -> list[str]:
     """State variables to record for a task: what the LLM sees, the predictor's inputs, what the scripted
     teacher's metrics read, and the action when the predictor uses it."""
-    from lapp_cli.metrics import METRICS
-
     names: list[str] = [v.name for v in spec.state.llm] + list(spec.state.predictor)
     for crit in spec.teacher.criteria:
         for metric in (crit.metric, crit.gate):

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from lapp_backends.robots import family_file, resolve_robot
+
 from lapp_cli.registry import close_match
 from lapp_cli.spec.errors import SpecProblem
 from lapp_cli.spec.loader import find_file
@@ -221,9 +223,8 @@ def load_family(path: Path, groups: Mapping[str, tuple[str, ...]]) -> Family:
 @functools.cache
 def schema_for(robot: str = "go2") -> Family:
     """The state schema of a robot (a ``[sim] robot`` value: a built-in name, a robot file, ``menagerie:X``)."""
-    from lapp_backends.robots import family_of, resolve_robot
-
-    return family_of(resolve_robot(robot))
+    found = resolve_robot(robot)
+    return load_family(family_file(found), found.groups)  # its shapes resolved against this robot's groups
 
 
 # --- what a task names of the robot's family, checked at load time (``lapp_cli.validate``) ---------------
@@ -235,8 +236,6 @@ def family_problems(spec: TaskSpec, robot_file: Path) -> tuple[Family | None, li
     """The robot's family (its state schema), or None with the problem noted, and what the ``[sim]`` section
     names that the robot or its family does not have.  A robot given as a file (``robot = "arm.toml"``) is
     found like a template (from ``robot_file``, the task file holding the key) and stored as an absolute path."""
-    from lapp_backends.robots import resolve_robot  # why: robots reads family files through this module
-
     sim = spec.sim
     problems: list[SpecProblem] = []
     if sim.robot.endswith(".toml"):

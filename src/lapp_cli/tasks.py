@@ -85,8 +85,6 @@ def list_tasks() -> list[Path]:
 
 def resolve_task(name_or_path: str) -> Path:
     """A path to an existing file, or a task name such as ``plane`` found in the task folders."""
-    from lapp_cli.spec.loader import is_file
-
     try:
         path = Path(name_or_path).expanduser()
     except RuntimeError:  # ~user that does not exist
@@ -103,6 +101,14 @@ def resolve_task(name_or_path: str) -> Path:
     known = ", ".join(tasks) or "none found"
     raise SpecError(name_or_path, None, f"no such task file or task name; {hint}(known tasks: {known}; "
                     "see lapp tasks list)")
+
+
+def is_file(path: Path) -> bool:
+    """``path.is_file()``, False for a name the OS rejects (too long, a NUL) instead of raising."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def _is_dir(path: Path) -> bool:

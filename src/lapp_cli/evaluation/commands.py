@@ -14,9 +14,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lapp_cli.evaluation import metrics as eval_metrics
-from lapp_cli.evaluation.policy import default_command, run_spec
+from lapp_cli.evaluation import plots
+from lapp_cli.evaluation.episodes import run_episodes
+from lapp_cli.evaluation.export import SUFFIX, export_policy
+from lapp_cli.evaluation.policy import default_command, load_policy, run_spec
+from lapp_cli.evaluation.render import RenderError, TrackingRenderer, open_sink, select_gl
 from lapp_cli.io import check_writable
 from lapp_cli.spec.errors import SpecError, error_line, note_line
+from lapp_cli.state import schema_for
 from lapp_cli.training.rundir import RunDir
 
 if TYPE_CHECKING:
@@ -56,9 +61,6 @@ def _checkpoint(run: RunDir, which: str | int) -> int:
 def evaluate(run: RunDir, spec: TaskSpec, names: Sequence[str], checkpoint: str | int, episodes: int,
              command: float | None, randomize: bool) -> dict[str, Any]:
     """Run the episodes and return the JSON object ``lapp eval --json`` prints."""
-    from lapp_cli.evaluation.episodes import run_episodes
-    from lapp_cli.evaluation.policy import load_policy
-
     with load_policy(run, checkpoint, num_envs=episodes, command=command, randomize=randomize, spec=spec) as lp:
         recorded = run_episodes(lp, eval_metrics.required_state(names, lp.spec))
         results = eval_metrics.summarize(names, recorded, lp.spec)
@@ -169,8 +171,6 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
              frames: Path | None = None, seconds: float = 10.0, command: float | None = None, fps: float = 25.0,
              width: int = 640, height: int = 480, overrides: Sequence[str] = ()) -> int:
     """Render the deterministic policy on one env, with a camera following the robot."""
-    from lapp_cli.evaluation.render import RenderError, select_gl
-
     if video is not None and frames is not None:
         raise SpecError(None, "--video/--frames", "give one of --video and --frames, not both")
     _positive(seconds, "--seconds")
@@ -193,9 +193,6 @@ def run_play(run: str | Path, console: Console, checkpoint: str | int = "latest"
         return 1
 
     import torch
-
-    from lapp_cli.evaluation.policy import load_policy
-    from lapp_cli.evaluation.render import TrackingRenderer, open_sink
 
     with load_policy(rundir, checkpoint, num_envs=1, command=command, spec=spec) as lp:
         dt = lp.env.dt
@@ -252,8 +249,6 @@ def run_plot(run: str | Path, console: Console, out: Path | None = None, checkpo
     check_writable(out, "--out", directory=True)
     out.mkdir(parents=True, exist_ok=True)
 
-    from lapp_cli.evaluation import plots
-
     written: list[Path] = []
     scalars = plots.read_scalars(rundir.events) if rundir.events.is_dir() else {}
     if scalars:
@@ -262,15 +257,10 @@ def run_plot(run: str | Path, console: Console, out: Path | None = None, checkpo
                                              f"{spec.task.name} — {_short(rundir)}", missing))
     else:
         console.print("[yellow]note[/yellow]: no TensorBoard scalars in this run yet; no learning curves")
-    from lapp_cli.state import schema_for
-
     family = schema_for(spec.sim.robot)
     if has_checkpoint and not set(eval_metrics.PLOT_STATE) <= set(family):
         console.print(f"note: the {family.name} family has no feet and base to draw; no gait or base plots")
     elif has_checkpoint:
-        from lapp_cli.evaluation.episodes import run_episodes
-        from lapp_cli.evaluation.policy import load_policy
-
         with load_policy(rundir, checkpoint, num_envs=1, command=command, spec=spec) as lp:
             episode = run_episodes(lp, eval_metrics.PLOT_STATE)
             dt, iteration = lp.env.dt, lp.iteration
@@ -296,8 +286,6 @@ def run_plot(run: str | Path, console: Console, out: Path | None = None, checkpo
 def run_export(run: str | Path, fmt: str, console: Console, out: Path | None = None,
                checkpoint: str | int = "latest") -> int:
     """The actor with its observation normalisation as one ONNX or TorchScript file, and a JSON beside it."""
-    from lapp_cli.evaluation.export import SUFFIX, export_policy
-
     if fmt not in SUFFIX:
         raise SpecError(None, "--format", f"unknown format {fmt!r}; choose onnx or torchscript")
     rundir = RunDir.find(run)
@@ -307,8 +295,6 @@ def run_export(run: str | Path, fmt: str, console: Console, out: Path | None = N
     if out.suffix == ".json":
         raise SpecError(None, "--out", "the model file cannot end in .json (the description goes there)")
     check_writable(out, "--out")
-
-    from lapp_cli.evaluation.policy import load_policy
 
     with load_policy(rundir, checkpoint, num_envs=1, spec=spec) as lp:
         model, meta = export_policy(lp, fmt, out)  # type: ignore[arg-type]

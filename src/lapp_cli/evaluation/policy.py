@@ -15,7 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from lapp_cli.env import TaskEnv
 from lapp_cli.spec.models import RandomizationSpec, TaskSpec
+from lapp_cli.training.ppo_config import rsl_rl_config
 from lapp_cli.training.rundir import RunDir, load_runner_state, read_meta
 from lapp_cli.validate import load_task
 
@@ -77,9 +79,7 @@ def load_policy(run: RunDir, checkpoint: str | int = "latest", *, num_envs: int 
     import torch
     from rsl_rl.runners import OnPolicyRunner
 
-    from lapp_cli.env import TaskEnv
-    from lapp_cli.training.ppo_config import rsl_rl_config
-    from lapp_cli.training.vecenv import LappVecEnv
+    from lapp_cli.training.vecenv import LappVecEnv  # why: torch loads once a run is found (errors come fast)
 
     path = run.checkpoint(checkpoint)
     meta = read_meta(path)

@@ -16,13 +16,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lapp_cli.labels.base import LabelBatch, LabelContext, LabelCounts, Labeller, LabellerError
+from lapp_cli.labels.llm import LitellmLabeller, read_api_key
 from lapp_cli.labels.parse import ReplyError, parse_reply
+from lapp_cli.labels.replay import ReplayLabeller
+from lapp_cli.labels.scripted import ScriptedLabeller
 from lapp_cli.labels.vote import LABEL_TO_Y, majority, to_y
 from lapp_cli.prompts import import_litellm
 from lapp_cli.registry import Entry, Registry, close_match
 from lapp_cli.spec.errors import SpecProblem
 from lapp_cli.spec.loader import find_file
-from lapp_cli.spec.secrets import looks_secret
+from lapp_cli.spec.secrets import check_sendable, looks_secret
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
@@ -34,16 +37,12 @@ LABELLERS = Registry("labeller")
 @LABELLERS.register()
 def scripted(spec: TaskSpec, arg: str) -> Labeller:
     """The offline scripted teacher: ranks each pair by the task's [teacher] criteria."""
-    from lapp_cli.labels.scripted import ScriptedLabeller
-
     return ScriptedLabeller(spec)
 
 
 @LABELLERS.register()
 def replay(spec: TaskSpec, arg: str) -> Labeller:
     """replay:FILE: the labels of a labelled pairs file, matched by pair id."""
-    from lapp_cli.labels.replay import ReplayLabeller
-
     source = spec.source_file
     found = find_file(arg, Path(source)) if source else None
     return ReplayLabeller(found or arg)
@@ -91,9 +90,6 @@ def make_labeller(spec: TaskSpec, spent_usd: float = 0.0) -> Labeller:
     if found is not None:
         entry, arg = found
         return entry.fn(spec, arg)
-    from lapp_cli.labels.llm import LitellmLabeller, read_api_key
-    from lapp_cli.spec.secrets import check_sendable
-
     check_sendable(spec)  # a resumed run's api_base lost its credentials to redaction: ask, never send it
     read_api_key(spec.llm)  # a missing key is known before the cache folder is made or a pair is rendered
     return LitellmLabeller(spec, spent_usd=spent_usd)

@@ -17,13 +17,18 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from lapp_backends import load_backend_class
 
 from lapp_cli.io import check_writable
 from lapp_cli.labels import LabelBatch, LabelContext, is_llm, make_labeller
 from lapp_cli.labels.base import LABEL_NAMES
+from lapp_cli.labels.cost import MIN_CACHED_PREFIX, Pricing
+from lapp_cli.labels.llm import supports_n
 from lapp_cli.pairs import PairSet
+from lapp_cli.predictor.queries import decayed, planned_pairs
 from lapp_cli.prompts import REFERENCE_MODEL, PromptBuilder, count_tokens, reply_example
 from lapp_cli.segments import buffer_for
+from lapp_cli.spec.errors import SpecError
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -38,8 +43,6 @@ class LabellingFailed(RuntimeError):
 def rollout_pairs(spec: TaskSpec, num_pairs: int, seed: int | None = None) -> PairSet:
     """Pairs from a short rollout of the task's backend with a uniformly random policy."""
     import torch
-    from lapp_backends import load_backend_class
-
     T = spec.prompt.segment_length
     num_envs = max(2 * num_pairs, 2)
     backend = load_backend_class(spec.sim.backend)(spec.sim.model_copy(update={"num_envs": num_envs}))
@@ -70,16 +73,12 @@ def rollout_pairs(spec: TaskSpec, num_pairs: int, seed: int | None = None) -> Pa
 def labelling_schedule(spec: TaskSpec) -> int:
     """Pairs a whole run labels: the initial set plus M*K pairs every M = relabel_interval iterations, K
     decaying round by round under ``preference.queries`` (at most that many when it may stop asking)."""
-    from lapp_cli.predictor.queries import planned_pairs
-
     return planned_pairs(spec.preference, spec.train.iterations)
 
 
 def labelling_rounds(spec: TaskSpec) -> list[int]:
     """Pairs of each labelling of a run, in order: the initial set, then one entry per relabel round (the
     schedule ``labelling_schedule`` sums)."""
-    from lapp_cli.predictor.queries import decayed
-
     pref = spec.preference
     return [pref.initial_pairs] + [pref.relabel_interval * decayed(pref, r)
                                    for r in range(spec.train.iterations // pref.relabel_interval)]
@@ -104,9 +103,6 @@ def estimate_bill(spec: TaskSpec, pairs: PairSet) -> dict[str, Any]:
     """Token counts and prices of the prompts ``pairs`` make (the first ``pairs_per_prompt`` of them), and the
     bill of a whole run of ``spec`` under its schedule; no network.  For a scripted labeller the counts and
     prices are the paper's model's (``REFERENCE_MODEL``)."""
-    from lapp_cli.labels.cost import MIN_CACHED_PREFIX, Pricing
-    from lapp_cli.labels.llm import supports_n
-
     k = spec.prompt.pairs_per_prompt
     if len(pairs) == 0:
         raise ValueError("no pairs to render (the segment file is empty)")
@@ -193,8 +189,6 @@ def budget_warning(spec: TaskSpec) -> str | None:
     """The line ``lapp train`` prints at start when the run's LLM labeller is expected to reach the budget
     cap (``cap_text`` on the dry run's bill: a short random-policy rollout renders one prompt, nothing is
     sent); None for a free labeller (scripted, replay), a fitting bill or a model without prices."""
-    from lapp_cli.labels.cost import Pricing
-
     if not spec.preference.enabled or not is_llm(spec.llm.labeller):
         return None
     if not Pricing(spec.llm.labeller, spec.llm).known:  # no bill to compare: the labeller says so itself
@@ -214,8 +208,6 @@ def run_label_dry_run(spec: TaskSpec, segments_path: str | Path | None, console:
     from rich.panel import Panel
     from rich.table import Table
     from rich.text import Text
-
-    from lapp_cli.labels.cost import MIN_CACHED_PREFIX
 
     pairs = PairSet.load(segments_path) if segments_path else rollout_pairs(spec, spec.prompt.pairs_per_prompt)
     bill = estimate_bill(spec, pairs)
@@ -324,8 +316,6 @@ def run_label(spec: TaskSpec, segments_path: str | Path, out_path: str | Path, c
     and nothing written.  An unwritable ``out_path`` is a ``SpecError`` before any labelling."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.text import Text
-
-    from lapp_cli.spec.errors import SpecError
 
     out_path = check_writable(out_path, "--out")  # before anything is paid for
     pairs = PairSet.load(segments_path)

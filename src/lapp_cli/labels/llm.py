@@ -46,6 +46,7 @@ from lapp_cli.labels.base import (
 from lapp_cli.labels.cache import CachedReply, ReplyCache
 from lapp_cli.labels.cost import Budget, Pricing, Verdict
 from lapp_cli.labels.parse import ReplyError, parse_reply
+from lapp_cli.labels.scripted import ScriptedTeacher
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import Prompt, PromptBuilder, count_tokens, import_litellm
 from lapp_cli.spec.models import LlmSpec, TaskSpec
@@ -228,8 +229,6 @@ class LitellmLabeller:
         self.rng = np.random.default_rng(seed + 2)
         self._teacher = None
         if spec.llm.scripted_agreement and spec.teacher.criteria:
-            from lapp_cli.labels.scripted import ScriptedTeacher
-
             self._teacher = ScriptedTeacher(spec.teacher, spec.sim.policy_dt, seed)
 
     @property

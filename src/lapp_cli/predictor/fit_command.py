@@ -14,6 +14,8 @@ from rich.table import Table
 
 from lapp_cli.io import check_writable
 from lapp_cli.pairs import PairSet
+from lapp_cli.spec.errors import SpecError
+from lapp_cli.state import schema_for
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -45,8 +47,7 @@ def run_fit(task_spec: TaskSpec, labels_path: str | Path, out_dir: str | Path | 
 
     The output folder is checked before the fit, so minutes of training are never lost to a bad path;
     paths are printed as plain text (escaped), never as rich markup."""
-    from lapp_cli.predictor.fitting import fit_pairs
-    from lapp_cli.state import schema_for
+    from lapp_cli.predictor.fitting import fit_pairs  # why: torch, once the paths are known to be good
 
     labels_path = Path(labels_path)
     out = Path(out_dir) if out_dir is not None else default_out_dir(labels_path)
@@ -76,8 +77,6 @@ def run_fit(task_spec: TaskSpec, labels_path: str | Path, out_dir: str | Path | 
     try:
         reward.save(out)
     except OSError as exc:  # the folder changed under us (disk full, replaced by a file) after the check
-        from lapp_cli.spec.errors import SpecError
-
         raise SpecError(out, "--out", f"cannot write the predictor ({exc.strerror or type(exc).__name__})") from None
     console.print(member_table(report))
     console.print(f"validation accuracy of the kept ensemble ({', '.join(map(str, report.kept))}): "

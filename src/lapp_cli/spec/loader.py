@@ -25,7 +25,7 @@ from lapp_cli.spec.errors import OVERRIDES, SpecError
 from lapp_cli.spec.models import EXAMPLES, NAMED_TABLES, TABLE_KEYS, TaskSpec, table_entries
 from lapp_cli.spec.profiles import PROFILES
 from lapp_cli.spec.secrets import is_secret_key, looks_secret, redact, shown_value
-from lapp_cli.tasks import shipped_dir
+from lapp_cli.tasks import is_file, shipped_dir
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -377,14 +377,6 @@ def _format_validation(exc: ValidationError, where: Callable[[Loc], str], data: 
 
 
 # --- names pydantic cannot check ------------------------------------------------------------------------
-
-def is_file(path: Path) -> bool:
-    """``path.is_file()``, False for a name the OS rejects (too long, a NUL) instead of raising."""
-    try:
-        return path.is_file()
-    except (OSError, ValueError):
-        return False
-
 
 def _exists(path: Path) -> bool:
     try:

@@ -10,10 +10,24 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lapp_cli.spec.errors import SpecError
-from lapp_cli.sweep.runner import INTERRUPTED, thread_overrides, train_command
+from lapp_cli.io import atomic_write_text, check_writable
+from lapp_cli.spec.errors import SpecError, note_line
+from lapp_cli.spec.loader import resolved_dict
+from lapp_cli.sweep.report import choose_metrics, curves, load_summary, markdown, requested, rich_tables
+from lapp_cli.sweep.runner import (
+    INTERRUPTED,
+    extend,
+    needs_evaluation,
+    run_local,
+    run_ray,
+    thread_overrides,
+    train_command,
+)
 from lapp_cli.sweep.spec import SweepSpec, dumps_sweep, load_sweep
 from lapp_cli.sweep.trials import SweepDir, Trial, expand
+from lapp_cli.tasks import resolve_task
+from lapp_cli.training.init_from import check_fits, find_source
+from lapp_cli.validate import load_task
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -30,8 +44,6 @@ def spec_digest(task_spec: TaskSpec) -> str:
     run) and the places of files (a moved checkout is the same trial)."""
     import hashlib
 
-    from lapp_cli.spec.loader import resolved_dict
-
     data = resolved_dict(task_spec)
     data["train"].pop("iterations", None)
     data["train"].pop("run_dir", None)
@@ -42,9 +54,6 @@ def spec_digest(task_spec: TaskSpec) -> str:
 def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
     """Each trial's spec resolves (task found, every override valid); the warm-start source exists and fits.
     Each trial gets its spec's digest, so a trial trained before its task file changed is not mixed in."""
-    from lapp_cli.tasks import resolve_task
-    from lapp_cli.validate import load_task
-
     problems: list[SpecError] = []
     digests: dict[tuple[str, str], str | None] = {}  # None: the cell's spec did not resolve
     for trial in trials:
@@ -59,8 +68,6 @@ def check_trials(spec: SweepSpec, trials: list[Trial], file: Path) -> None:
         try:
             task_spec = load_task(resolve_task(trial.task), overrides)
             if spec.sweep.init_from:
-                from lapp_cli.training.init_from import check_fits, find_source
-
                 check_fits(find_source(spec.sweep.init_from, root=task_spec.train.run_dir), task_spec)
             trial.spec_digest = digests[cell] = spec_digest(task_spec)
         except SpecError as exc:
@@ -109,8 +116,6 @@ def resolve_source(spec: SweepSpec, file: Path) -> None:
         raise SpecError(file, "sweep.init_from", "this sweep warm-starts every trial from a trained run: name it, "
                         "e.g. lapp sweep FILE --set 'sweep.init_from=\"runs/plane/RUN\"'")
     if spec.sweep.init_from:
-        from lapp_cli.training.init_from import find_source
-
         try:
             spec.sweep.init_from = find_source(spec.sweep.init_from).recorded
         except SpecError as exc:
@@ -135,14 +140,10 @@ def run_sweep(file: Path, console: Console, folder: Path | None = None, ray: str
             _say(console, f"  {trial.id}: " + " ".join(train_command(trial, spec, sweep.trial_dir(trial.id) / "runs",
                                                                       None)[1:]))
         return 0
-    from lapp_cli.io import check_writable
-
     check_writable(folder, "--dir", directory=True)
     # the folder keeps the sweep as it runs: with the overrides, and the warm-start source as resolved
     as_run = dumps_sweep(spec) if overrides or spec.sweep.init_from else file.read_text(encoding="utf-8")
     trials = sweep.create(as_run, trials)
-    from lapp_cli.sweep.runner import extend, needs_evaluation, run_local, run_ray
-
     longer = extend(spec, sweep, trials)
     unmeasured = needs_evaluation(spec, sweep, trials)
     done = sum(t.state == "evaluated" for t in trials)
@@ -177,9 +178,6 @@ def run_report(folders: list[Path], console: Console, json_out: bool = False, ou
     """Tables on ``console`` (rich, to its width), or Markdown (``markdown_out``) or JSON alone on its file;
     ``out`` adds report.md (every table), report.json and curves.png. What the curves leave out is a note
     on stderr."""
-    from lapp_cli.spec.errors import note_line
-    from lapp_cli.sweep.report import choose_metrics, curves, load_summary, markdown, requested, rich_tables
-
     if not folders:
         raise SpecError(None, "SWEEP", "give one or more sweep folders")
     if json_out and markdown_out:
@@ -196,8 +194,6 @@ def run_report(folders: list[Path], console: Console, json_out: bool = False, ou
         for table in rich_tables(summary, names, checkpoints=checkpoints, width=console.width):
             console.print(table)
     if out is not None:
-        from lapp_cli.io import atomic_write_text, check_writable
-
         check_writable(out, "--out", directory=True)
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "report.md", markdown(summary, names))

@@ -21,7 +21,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from lapp_cli.io import atomic_write_text
 from lapp_cli.spec.errors import SpecError, error_line
+from lapp_cli.sweep.report import choose_metrics, load_summary, markdown, requested
 
 BLOCK = re.compile(r"^<!-- lapp report (?P<args>[^\n]*?) -->\n(?P<body>.*?)^<!-- end lapp report -->$",
                    re.MULTILINE | re.DOTALL)
@@ -85,8 +87,6 @@ def parse(args: str, where: str) -> Args:
 
 def render(args: str, root: Path, where: str = "") -> str:
     """What `lapp report ARGS --markdown` prints when run in ``root``."""
-    from lapp_cli.sweep.report import choose_metrics, load_summary, markdown, requested
-
     ns = parse(args, where)
     try:
         summary = load_summary([Path(f) for f in ns.folders], requested(ns.metric), root=root)
@@ -120,8 +120,6 @@ def rewrite(path: Path, root: Path) -> bool:
     new = "".join([*out, text[last:]])
     if new == text:
         return False
-    from lapp_cli.io import atomic_write_text
-
     mode = path.stat().st_mode & 0o777
     atomic_write_text(path, new)
     path.chmod(mode)  # a page keeps its mode (the atomic write makes a private file)

@@ -21,7 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lapp_cli.evaluation.metrics import rows, unit_of
+from lapp_cli.evaluation.plots import _figure, read_scalars
 from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.loader import read_toml
 from lapp_cli.sweep.spec import Bound, SweepSpec
 from lapp_cli.sweep.trials import SweepDir, Trial
 
@@ -53,8 +56,6 @@ def load_cells(sweep: SweepDir) -> tuple[SweepSpec, list[Cell]]:
 
 
 def _toml(path: Path) -> dict[str, Any]:
-    from lapp_cli.spec.loader import read_toml
-
     if not path.is_file():
         raise SpecError(path, None, "the sweep file copy is missing")
     return read_toml(path)
@@ -141,8 +142,6 @@ def default_metrics(summary: dict[str, Any]) -> list[str]:
     """What the sweep file says it is about: the metrics its [eval] names one by one (the task's own, such as
     sync_error or cadence, rather than the groups velocity_tracking and gait), then speed error, foot slip and
     falls, then the rest of its [eval.criterion]; of those, what some checkpoint has."""
-    from lapp_cli.evaluation.metrics import rows
-
     own = [rows(n)[0].label for n in summary.get("eval_metrics", []) if n != "all" and len(rows(n)) == 1]
     have = set(measured(summary))
     return [m for m in dict.fromkeys([*(m for m in own if m not in CORE), *CORE, *summary["criterion"]])
@@ -152,8 +151,6 @@ def default_metrics(summary: dict[str, Any]) -> list[str]:
 def requested(metric: str | None) -> list[str] | None:
     """The eval rows ``--metric a,b`` names, as the sweep file's [eval] names them (``velocity_tracking`` is
     ``velocity_error`` and ``forward_velocity``); None for every one (no ``--metric``, or ``all``)."""
-    from lapp_cli.evaluation.metrics import rows
-
     names = [n.strip() for n in (metric or "").split(",") if n.strip()]
     if not names or "all" in names:
         return None
@@ -163,8 +160,6 @@ def requested(metric: str | None) -> list[str] | None:
 def choose_metrics(summary: dict[str, Any], metric: str | None) -> list[str]:
     """The columns and panels: those ``--metric`` names (``all``: every measured one), or the defaults.
     SpecError for a name no checkpoint has."""
-    from lapp_cli.evaluation.metrics import rows
-
     if metric is None:
         return default_metrics(summary)
     have = measured(summary)
@@ -182,8 +177,6 @@ def choose_metrics(summary: dict[str, Any], metric: str | None) -> list[str]:
 
 def header(label: str) -> str:
     """A column's or axis' name: the quantity and its unit, e.g. "touchdown rate FL (1/s)"."""
-    from lapp_cli.evaluation.metrics import unit_of
-
     unit = unit_of(label)
     return label.replace("_", " ") + (f" ({unit})" if unit else "")
 
@@ -371,8 +364,6 @@ class Panel:
 def panels(summary: dict[str, Any], metrics: Sequence[str],
            scalars_of: Callable[[str | None], dict]) -> tuple[list[Panel], list[str]]:
     """The panels with something to draw, and one line per reason others were left out."""
-    from lapp_cli.evaluation.metrics import unit_of
-
     out: list[Panel] = []
     no_events: list[str] = []
     for title, ylabel, tag in CURVE_TAGS:
@@ -402,8 +393,6 @@ def panels(summary: dict[str, Any], metrics: Sequence[str],
 
 def event_scalars() -> Callable[[str | None], dict]:
     """A trial's run folder -> its TensorBoard scalars ({} when gone), each folder read once."""
-    from lapp_cli.evaluation.plots import read_scalars
-
     read: dict[str, dict] = {}
 
     def scalars_of(run: str | None) -> dict:
@@ -423,8 +412,6 @@ def figure(summary: dict[str, Any], metrics: Sequence[str],
     every axis named with its unit; None when no panel has data. And one line per panel left out."""
     from matplotlib.lines import Line2D
     from matplotlib.ticker import MaxNLocator
-
-    from lapp_cli.evaluation.plots import _figure
 
     shown, notes = panels(summary, metrics, scalars_of or event_scalars())
     if not shown:

@@ -23,9 +23,11 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from lapp_cli.evaluation.metrics import rows
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.sweep.spec import SweepSpec
 from lapp_cli.sweep.trials import SweepDir, Trial
+from lapp_cli.training.rundir import RunDir, read_meta
 
 INTERRUPTED = 130
 _RUNNING: set[subprocess.Popen[str]] = set()  # this process's trial subprocesses (local runs)
@@ -111,8 +113,6 @@ class Point(NamedTuple):
 
 def checkpoint_points(run: Path) -> list[Point]:
     """The run's complete checkpoints, in order."""
-    from lapp_cli.training.rundir import RunDir, read_meta
-
     rundir = RunDir(run)
     return [_point(read_meta(folder)) for folder in rundir.checkpoint_folders()
             if rundir.incomplete_reason(folder) is None]
@@ -142,8 +142,6 @@ def extend(spec: SweepSpec, sweep: SweepDir, trials: list[Trial]) -> list[Trial]
 
 def spent(trial: Trial) -> float:
     """USD the trial's run has paid for labels so far (its newest complete checkpoint's count)."""
-    from lapp_cli.training.rundir import RunDir, read_meta
-
     if trial.run is None or not Path(trial.run).is_dir():
         return 0.0
     newest = RunDir(trial.run).latest_checkpoint()
@@ -160,8 +158,6 @@ def _wanted(spec: SweepSpec, run: Path) -> list[Point]:
 def missing_metrics(spec: SweepSpec, row: dict[str, Any] | None) -> list[str]:
     """The sweep's eval metrics an evaluated checkpoint's row lacks (all of them when it has no row), so a
     metric added to the sweep file later is evaluated on its own, without training or re-evaluating the rest."""
-    from lapp_cli.evaluation.metrics import rows
-
     if row is None:
         return list(spec.eval.metrics)
     if "all" in spec.eval.metrics:  # which rows `all` gives depends on the task: an evaluated row has them

@@ -32,6 +32,7 @@ from typing import Any, Literal
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.loader import apply_overrides, read_toml
 from lapp_cli.spec.models import Strict
 
 
@@ -118,8 +119,6 @@ class SweepSpec(Strict):
 def load_sweep(path: str | Path, overrides: list[str] | None = None) -> SweepSpec:
     """The sweep file with ``--set KEY=VALUE`` overrides of its own keys (e.g. ``sweep.init_from="runs/..."``),
     validated; SpecError naming the file and each bad key otherwise."""
-    from lapp_cli.spec.loader import apply_overrides, read_toml
-
     path = Path(path)
     if not path.is_file():
         raise SpecError(path, None, "sweep file not found")

@@ -17,7 +17,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from lapp_cli.io import atomic_write, load_tensors
 from lapp_cli.pairs import PairSet
+from lapp_cli.predictor import PreferenceReward
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.spec.models import TaskSpec
 from lapp_cli.training.rundir import RunDir, load_runner_state, read_meta
@@ -31,8 +33,6 @@ class Checkpointer:
 
     def save(self, iteration: int, runner: Any, schedule: PreferenceSchedule) -> Path:
         """Checkpoint after ``iteration`` (the last completed one); named by iterations completed."""
-        from lapp_cli.io import atomic_write
-
         model, dataset, pending, schedule_state = schedule.checkpoint_parts()
 
         def fill(tmp: Path) -> None:
@@ -64,9 +64,6 @@ class Checkpointer:
 
         Every file is read as data only (no unpickling of objects): a damaged or crafted file is a
         SpecError naming it."""
-        from lapp_cli.io import load_tensors
-        from lapp_cli.predictor import PreferenceReward
-
         meta = read_meta(checkpoint)
         load_runner_state(runner, checkpoint / "policy.pt")
         iteration = int(meta["iteration"]) - 1

@@ -15,9 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lapp_backends.robots import default_joint_angles, resolve_robot
+
+from lapp_cli.io import load_tensors
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.spec.models import ObsTerm, TaskSpec
+from lapp_cli.state import schema_for
 from lapp_cli.training.rundir import RunDir, load_runner_state
+from lapp_cli.validate import load_task
 
 KEY = "train.init_from"
 
@@ -44,8 +49,6 @@ def split_source(value: str) -> tuple[str, str]:
 
 def find_source(value: str, root: str | Path = "runs") -> InitSource:
     """The run and complete checkpoint ``value`` names (``latest`` as a run: the newest under ``root``)."""
-    from lapp_cli.validate import load_task
-
     run_text, which = split_source(value)
     try:
         run = RunDir.find(run_text, root=root)
@@ -58,8 +61,6 @@ def find_source(value: str, root: str | Path = "runs") -> InitSource:
 
 
 def _obs_layout(terms: list[ObsTerm], robot: str) -> list[tuple[str, int, float]]:
-    from lapp_cli.state import schema_for
-
     schema = schema_for(robot)
     return [(t.name, schema[t.name].size if t.name in schema else 0, float(t.scale)) for t in terms]
 
@@ -86,8 +87,6 @@ def _layout_difference(kind: str, there: list[tuple[str, int, float]], here: lis
 
 def layout_differences(source: TaskSpec, target: TaskSpec, critic: bool) -> list[str]:
     """Every reason the source's networks cannot drive ``target``'s env as they drove their own."""
-    from lapp_cli.state import schema_for
-
     out: list[str] = []
     if source.sim.robot != target.sim.robot:
         return [f"sim.robot is {source.sim.robot!r} in the source, {target.sim.robot!r} here"]
@@ -121,8 +120,6 @@ def layout_differences(source: TaskSpec, target: TaskSpec, critic: bool) -> list
 
 def _moved_joints(source: TaskSpec, target: TaskSpec) -> list[str]:
     """The joints whose default angle (the robot's, with each spec's overrides) differs between the specs."""
-    from lapp_backends.robots import default_joint_angles, resolve_robot
-
     robot = resolve_robot(target.sim.robot)
     there = default_joint_angles(robot, source.sim.init.default_joint_pos)
     here = default_joint_angles(robot, target.sim.init.default_joint_pos)
@@ -139,8 +136,6 @@ def check_fits(source: InitSource, target: TaskSpec) -> None:
 def check_readable(source: InitSource, critic: bool) -> None:
     """SpecError unless the source's policy file loads safely and holds the networks a warm start copies:
     checked before the new run's folder exists, so a damaged file leaves no empty run behind."""
-    from lapp_cli.io import load_tensors
-
     path = source.checkpoint / "policy.pt"
     saved = load_tensors(path, "policy checkpoint")
     for key in ("actor_state_dict",) + (("critic_state_dict",) if critic else ()):

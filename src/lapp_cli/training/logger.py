@@ -23,7 +23,9 @@ from typing import Any
 import numpy as np
 
 from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.loader import resolved_dict
 from lapp_cli.spec.models import TaskSpec
+from lapp_cli.training.ppo_config import logger_config, rsl_rl_config
 
 WANDB_INSTALL = "pip install 'lapp-cli[wandb]'"
 LABEL_COUNTERS = ("errors", "ties", "dropped", "request_errors", "failed_prompts", "failed_rounds",
@@ -69,9 +71,6 @@ class RunLogger:
         check_logger_ready(spec)
         import wandb
         from rsl_rl.utils import resolve_class
-
-        from lapp_cli.spec.loader import resolved_dict
-        from lapp_cli.training.ppo_config import logger_config, rsl_rl_config
 
         config = logger_config(spec.train)
         run_folder = self.events.parent

@@ -33,11 +33,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from lapp_cli.env import TaskEnv, task_reads
+from lapp_cli.segments import buffer_for
 from lapp_cli.spec.models import TaskSpec
 from lapp_cli.training.checkpoint import Checkpointer
+from lapp_cli.training.init_from import check_fits, find_source, load_initial_weights
 from lapp_cli.training.logger import RunLogger, mean_env_logs
+from lapp_cli.training.ppo_config import rsl_rl_config
+from lapp_cli.training.preference import PreferenceListener, SegmentListener
 from lapp_cli.training.rundir import RunDir
 from lapp_cli.training.schedule import LabellingFailed, PreferenceSchedule, RoundProgress, TrainingError
+from lapp_cli.training.vecenv import LappVecEnv
 
 __all__ = ["LabellingFailed", "Trainer", "TrainingError"]
 
@@ -48,11 +54,6 @@ class Trainer:
     def __init__(self, spec: TaskSpec, run: RunDir, on_iteration: Callable[[dict[str, Any]], None] | None = None,
                  log: Callable[[str], None] = print, progress: RoundProgress | None = None) -> None:
         from rsl_rl.runners import OnPolicyRunner
-
-        from lapp_cli.env import TaskEnv, task_reads
-        from lapp_cli.training.ppo_config import rsl_rl_config
-        from lapp_cli.training.preference import PreferenceListener, SegmentListener
-        from lapp_cli.training.vecenv import LappVecEnv
 
         torch.set_num_threads(spec.train.torch_threads)
         self.spec, self.run, self.log = spec, run, log
@@ -66,8 +67,6 @@ class Trainer:
         self.pref_listener: PreferenceListener | None = None
         self.buffer = None
         if self.pref_enabled:
-            from lapp_cli.segments import buffer_for
-
             self.buffer = buffer_for(spec, self.env.num_envs)
             self.env.listeners.append(SegmentListener(self.buffer))
             self.pref_listener = PreferenceListener(self.env.num_envs, spec.preference.beta)
@@ -98,8 +97,6 @@ class Trainer:
 
     def init_from_source(self) -> None:
         """A new run's policy from another run's checkpoint (train.init_from); everything else starts fresh."""
-        from lapp_cli.training.init_from import check_fits, find_source, load_initial_weights
-
         try:
             source = find_source(str(self.spec.train.init_from), root=self.spec.train.run_dir)
             check_fits(source, self.spec)

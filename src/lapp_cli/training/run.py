@@ -13,9 +13,16 @@ from pathlib import Path
 from rich.console import Console
 
 from lapp_cli.io import check_writable
+from lapp_cli.labels import LabellerError, is_llm
+from lapp_cli.labels.commands import budget_warning
+from lapp_cli.labels.llm import read_api_key
 from lapp_cli.spec import SpecError, dumps_toml, find_file
 from lapp_cli.spec.errors import error_line
 from lapp_cli.spec.models import TaskSpec
+from lapp_cli.spec.secrets import check_sendable
+from lapp_cli.tasks import resolve_task
+from lapp_cli.training.display import TrainDisplay
+from lapp_cli.training.init_from import check_fits, check_readable, find_source
 from lapp_cli.training.logger import check_logger_ready
 from lapp_cli.training.rundir import RunDir, read_meta
 from lapp_cli.validate import load_task
@@ -38,8 +45,6 @@ def _say(console: Console, message: str) -> None:
 
 
 def _find_resumed(task: str | None, resume: str, overrides: list[str]) -> tuple[RunDir, TaskSpec]:
-    from lapp_cli.tasks import resolve_task
-
     root, name = "runs", None
     if task is not None:  # `lapp train plane --resume latest`: newest run of that task
         task_spec = load_task(resolve_task(task))
@@ -51,14 +56,9 @@ def _find_resumed(task: str | None, resume: str, overrides: list[str]) -> tuple[
 def check_labeller_ready(spec: TaskSpec) -> None:
     """What an LLM labeller needs and can be checked offline, before any rollout: the key variable is set
     and no setting lost its credential to redaction (a resumed run's api_base)."""
-    from lapp_cli.labels import LabellerError, is_llm
-    from lapp_cli.spec.secrets import check_sendable
-
     if not spec.preference.enabled or not is_llm(spec.llm.labeller):
         return
     check_sendable(spec)
-    from lapp_cli.labels.llm import read_api_key
-
     try:
         read_api_key(spec.llm)  # the key itself stays where it is: only whether it is there matters here
     except LabellerError as exc:
@@ -68,8 +68,6 @@ def check_labeller_ready(spec: TaskSpec) -> None:
 def warn_over_budget(spec: TaskSpec, console: Console) -> None:
     """One line at start when the LLM bill expected of the run's schedule is over llm.max_cost_usd: where
     labelling stops and what llm.on_budget does then (a free labeller says nothing)."""
-    from lapp_cli.labels.commands import budget_warning
-
     warning = budget_warning(spec)
     if warning is not None:
         _say(console, f"warning: {warning}")
@@ -79,8 +77,6 @@ def resolve_init_source(spec: TaskSpec) -> str:
     """``train.init_from`` as the folder and checkpoint it names now (``latest`` moves on as the source trains),
     after checking that the source's networks fit this task (a SpecError names each difference) and that its
     policy file is readable."""
-    from lapp_cli.training.init_from import check_fits, check_readable, find_source
-
     source = find_source(str(spec.train.init_from), root=spec.train.run_dir)
     check_fits(source, spec)
     check_readable(source, spec.train.init_critic)
@@ -88,8 +84,6 @@ def resolve_init_source(spec: TaskSpec) -> str:
 
 
 def run_training(task: str | None, overrides: list[str], resume: str | None, console: Console) -> int:
-    from lapp_cli.tasks import resolve_task
-
     if resume is not None:
         run, spec = _find_resumed(task, resume, overrides)
         check_labeller_ready(spec)
@@ -117,11 +111,7 @@ def run_training(task: str | None, overrides: list[str], resume: str | None, con
 
 
 def _train(spec: TaskSpec, run: RunDir, checkpoint: Path | None, console: Console) -> int:
-    import torch  # noqa: F401  (heavy imports start here, after the spec is known to be valid)
-
-    from lapp_cli.labels import LabellerError
-    from lapp_cli.training.display import TrainDisplay
-    from lapp_cli.training.loop import LabellingFailed, Trainer, TrainingError
+    from lapp_cli.training.loop import LabellingFailed, Trainer, TrainingError  # why: torch, once the spec is valid
 
     _say(console, f"run directory: {run.path}")
     start = 0 if checkpoint is None else int(read_meta(checkpoint)["iteration"])

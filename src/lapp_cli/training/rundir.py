@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from lapp_cli.io import atomic_write_text
+from lapp_cli.io import atomic_write_text, load_tensors, read_json
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.training.runlock import RunLock
 
@@ -242,8 +242,6 @@ class RunDir:
 
 # ------------------------------------------------------------------ loading what a checkpoint holds
 def read_meta(checkpoint: Path) -> dict:
-    from lapp_cli.io import read_json
-
     meta = read_json(checkpoint / "meta.json", "checkpoint metadata")
     if not isinstance(meta.get("iteration"), int):
         raise SpecError(checkpoint / "meta.json", "iteration", "expected the number of iterations completed")
@@ -253,8 +251,6 @@ def read_meta(checkpoint: Path) -> dict:
 def load_runner_state(runner: object, path: Path, load_cfg: dict | None = None) -> dict:
     """Load an rsl_rl ``policy.pt`` into ``runner`` without rsl_rl's ``runner.load``, which unpickles with
     ``weights_only=False`` (a crafted file would run code).  What ``runner.load`` does, otherwise."""
-    from lapp_cli.io import load_tensors
-
     saved = load_tensors(path, "policy checkpoint")
     try:
         load_iteration = runner.alg.load(saved, load_cfg, True)  # type: ignore[attr-defined]

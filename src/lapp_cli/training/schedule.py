@@ -28,9 +28,12 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 import torch
 
+from lapp_cli.labels import LabelContext, make_labeller
 from lapp_cli.pairs import PairSet
+from lapp_cli.predictor import fit_pairs
 from lapp_cli.predictor.queries import QueryPlan, select_queries
 from lapp_cli.spec.models import TaskSpec
+from lapp_cli.state import schema_for
 
 if TYPE_CHECKING:
     from lapp_cli.predictor.fitting import EpochCallback
@@ -169,10 +172,6 @@ def fifo(dataset: PairSet | None, new: PairSet, size: int) -> PairSet:
 def relabel_and_fit(labeller: Any, pairs: PairSet, dataset: PairSet | None, spec: TaskSpec, seed: int,
                     iteration: int, progress: RoundProgress | None = None, foreground: bool = True) -> RelabelResult:
     """Label ``pairs``, push them into the FIFO dataset, fit a fresh ensemble. Runs in a worker thread."""
-    from lapp_cli.labels import LabelContext
-    from lapp_cli.predictor import fit_pairs
-    from lapp_cli.state import schema_for
-
     start = time.perf_counter()
     watch = (nullcontext(None) if progress is None else
              progress.labelling(stage_title(iteration, "labels"), len(pairs), foreground))
@@ -243,8 +242,6 @@ class PreferenceSchedule:
     def make_labeller(self) -> None:
         """The labeller, told what a resumed run has spent (its budget cap counts it)."""
         if self.enabled and self.labeller is None:
-            from lapp_cli.labels import make_labeller
-
             self.labeller = make_labeller(self.spec, spent_usd=self.totals.cost_usd)
 
     def before_iteration(self) -> None:
