@@ -62,6 +62,7 @@ docs: setup
 
 lint: setup-dev
 	$(VENV)/bin/ruff check src backends tests benchmarks
+	$(VENV)/bin/lint-imports
 
 bench: setup-dev
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done

@@ -87,7 +87,7 @@ def built_in(registry: Any) -> dict[str, Any]:
     return {name: entry for name, entry in registry.items() if entry.source.startswith("lapp (")}
 
 
-DESELECTED: list[pytest.Item] = []  # what -m or -k left out: tests/test_layout.py checks every collected test
+DESELECTED: list[pytest.Item] = []  # what -m or -k left out: tests/repo/test_layout.py checks every collected test
 
 
 def pytest_deselected(items: list[pytest.Item]) -> None:
@@ -98,7 +98,7 @@ def legged_task_files() -> list[Path]:
     """The shipped tasks of legged robots: the ones PyBullet builds (the Shadow Hands' run on MuJoCo only)."""
     from lapp_backends.robots import resolve_robot
 
-    from lapp_cli.spec import load_task
+    from lapp_cli.validate import load_task
 
     return [p for p in sorted(TASKS.glob("*.toml")) if resolve_robot(load_task(p).sim.robot).family == "legged"]
 
@@ -132,9 +132,9 @@ def arm(tmp_path: Path) -> Path:
 
 def make_trainer(tmp_path: Path, *extra: str, task: str = "plane.toml") -> Trainer:
     """A Trainer of SMALL (and ``extra``) with its run folder under ``tmp_path``."""
-    from lapp_cli.spec import load_task
     from lapp_cli.training.loop import Trainer
     from lapp_cli.training.run import _new_run
+    from lapp_cli.validate import load_task
 
     spec = load_task(TASKS / task, [*SMALL, f"train.run_dir={str(tmp_path / 'runs')!r}", *extra])
     return Trainer(spec, _new_run(spec), log=lambda _msg: None)

@@ -28,6 +28,7 @@ from mujoco import batch as mj_batch
 from lapp_cli.io import available_cores
 
 if TYPE_CHECKING:
+    from lapp_cli.spec.errors import SpecProblem
     from lapp_cli.spec.models import SimSpec
 
 _BAD_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -43,16 +44,22 @@ class MujocoBackend(BackendCore):
     def __new__(cls, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> MujocoBackend:
         robot = resolve_robot(sim.robot) if cls is MujocoBackend else None
         if robot is not None and robot.parts:
-            from lapp_backends.mujoco.parts import PartsBackend
+            from lapp_backends.mujoco.parts import PartsBackend  # why: it subclasses this class (a cycle)
 
             return super().__new__(PartsBackend)
         if robot is not None and robot.mjcf is not None:
-            from lapp_backends.mujoco.articulated import ArticulatedBackend
+            from lapp_backends.mujoco.articulated import ArticulatedBackend  # why: it subclasses this class
 
             return super().__new__(ArticulatedBackend)
         return super().__new__(cls)
 
     label = "MuJoCo"  # in the CPU-tensor error
+
+    @classmethod
+    def check_supported(cls, sim: SimSpec) -> list[SpecProblem]:
+        """Nothing: MuJoCo builds every robot, terrain and scene lapp describes."""
+        return []
+
 
     def __init__(self, sim: SimSpec, device: str = "cpu", reads: Collection[str] | None = None) -> None:
         self._require_cpu(device, self.label)

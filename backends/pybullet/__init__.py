@@ -8,12 +8,14 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["PybulletBackend"]
+from lapp_backends.pybullet.support import check_supported  # the light path of ``lapp_backends.problems``
+
+__all__ = ["PybulletBackend", "check_supported"]
 
 
 def __getattr__(name: str) -> Any:
     if name == "PybulletBackend":
-        from lapp_backends.pybullet.backend import PybulletBackend
+        from lapp_backends.pybullet.backend import PybulletBackend  # why: torch and pybullet load with the class
 
         return PybulletBackend
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

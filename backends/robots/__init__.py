@@ -331,7 +331,7 @@ def resolve_robot(name: str) -> Robot:
     """A ``[sim] robot`` value: a built-in name, a path to a robot file, or ``menagerie:<name>``; read once
     per process (the backend, the task loader and the state schema all ask for it)."""
     if name.startswith("menagerie:"):
-        from lapp_backends.mujoco.menagerie import load_menagerie_robot
+        from lapp_backends.robots.menagerie import load_menagerie_robot  # why: it imports mujoco to read the model
 
         return load_menagerie_robot(name.partition(":")[2])
     return load_robot(name)
@@ -348,13 +348,6 @@ def family_file(robot: Robot) -> Path:
                             f"(built-in families: {', '.join(known)})")
 
 
-def family_of(robot: Robot) -> Any:  # lapp_cli.state.Family
-    """The robot's family, its shapes resolved against this robot's joints and feet."""
-    from lapp_cli.state import load_family
-
-    return load_family(family_file(robot), robot.groups)
-
-
-__all__ = ["Body", "ContactParams", "Geom", "Joint", "Mount", "Part", "PartModel", "Robot", "family_file", "family_of",
+__all__ = ["Body", "ContactParams", "Geom", "Joint", "Mount", "Part", "PartModel", "Robot", "family_file",
            "load_robot",
            "resolve_robot"]

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["WarpBackend"]
+from lapp_backends.warp.support import check_supported  # the light path of ``lapp_backends.problems``
+
+__all__ = ["WarpBackend", "check_supported"]
 
 
 def __getattr__(name: str) -> Any:
     if name == "WarpBackend":
-        from lapp_backends.warp.backend import WarpBackend
+        from lapp_backends.warp.backend import WarpBackend  # why: torch, mujoco and warp load with the class
 
         return WarpBackend
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

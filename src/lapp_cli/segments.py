@@ -29,8 +29,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lapp_cli.metrics import METRICS
 from lapp_cli.pairs import PairSet
 from lapp_cli.registry import Registry, close_match
+from lapp_cli.spec.errors import SpecProblem
 
 if TYPE_CHECKING:
     from lapp_cli.spec.models import TaskSpec
@@ -137,8 +139,6 @@ class _TorchRecords:
 def capture_names(spec: TaskSpec) -> list[str]:
     """State variables to record for a task: what the LLM sees, the predictor's inputs, what the scripted
     teacher's metrics read, and the action when the predictor uses it."""
-    from lapp_cli.metrics import METRICS
-
     names: list[str] = [v.name for v in spec.state.llm] + list(spec.state.predictor)
     for crit in spec.teacher.criteria:
         for metric in (crit.metric, crit.gate):
@@ -387,3 +387,12 @@ def buffer_for(spec: TaskSpec, num_envs: int | None = None, extra_names: Sequenc
     return SegmentBuffer(capture_names(spec) + list(extra_names), num_envs or spec.sim.num_envs,
                          spec.prompt.segment_length, dt=spec.sim.policy_dt, pool_size=spec.prompt.pool_size,
                          seed=spec.sim.seed, meta={"task": spec.task.name}, device=device)
+
+
+def problems(spec: TaskSpec) -> list[SpecProblem]:
+    """``preference.sampling`` names an installed pair selector."""
+    sampling = spec.preference.sampling
+    if sampling in PAIR_SELECTORS:
+        return []
+    return [SpecProblem(("preference", "sampling"), f"unknown pair selector {sampling!r}"
+                        f"{close_match(sampling, PAIR_SELECTORS)}; installed: {', '.join(PAIR_SELECTORS)}")]

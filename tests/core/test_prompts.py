@@ -21,9 +21,10 @@ from lapp_cli.prompts import (
     template_path,
     template_problems,
 )
-from lapp_cli.spec import SpecError, TaskSpec, load_task
+from lapp_cli.spec import SpecError, TaskSpec
 from lapp_cli.spec.models import LlmVar
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 from tests.conftest import LAPP, ROOT, TASKS
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it

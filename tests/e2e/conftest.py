@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from lapp_cli.spec import load_task
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 from tests.conftest import SMALL, TASKS
 
 # Short episodes keep every rollout quick; normalisation on, so the export must carry it.

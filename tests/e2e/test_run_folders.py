@@ -20,10 +20,11 @@ import torch
 from rich.console import Console
 
 from lapp_cli.evaluation.commands import run_eval, run_export, run_play, run_plot
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import run_training
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 from tests.conftest import LAPP, ROOT, SMALL, TASKS
 
 pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("made_run")]

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from lapp_cli.spec import load_task
 from lapp_cli.sweep.runner import checkpoint_points
 from lapp_cli.sweep.trials import SweepDir
+from lapp_cli.validate import load_task
 from tests.conftest import LAPP, ROOT, sweep_file, tiny_sweep
 
 pytestmark = pytest.mark.e2e

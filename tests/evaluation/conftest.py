@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 

@@ -15,7 +15,8 @@ from lapp_cli.env import TaskEnv
 from lapp_cli.evaluation import metrics as em
 from lapp_cli.evaluation.metrics import EmptyEpisodeWarning, Episodes, success_rule, summarize
 from lapp_cli.metrics import METRICS
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
+from lapp_cli.validate import load_task
 from tests.conftest import ROOT, TASKS
 
 DT = 0.02

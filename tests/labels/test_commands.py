@@ -23,7 +23,7 @@ from lapp_cli.labels.commands import (
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.prompts import import_litellm
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS, saved_pairs
 
 

@@ -11,8 +11,8 @@ from lapp_cli.labels import make_labeller
 from lapp_cli.labels.replay import ReplayLabeller
 from lapp_cli.labels.scripted import ScriptedLabeller
 from lapp_cli.pairs import PairSet
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import CriterionSpec, TeacherSpec
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 pytestmark = pytest.mark.unit

@@ -9,8 +9,8 @@ from lapp_cli.labels import LabelContext, make_labeller
 from lapp_cli.labels.scripted import ScriptedLabeller, ScriptedTeacher
 from lapp_cli.metrics.library import compute
 from lapp_cli.pairs import PairSet
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import CriterionSpec, TeacherSpec
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 pytestmark = pytest.mark.unit

@@ -11,8 +11,8 @@ import torch
 
 from lapp_cli.metrics import METRICS
 from lapp_cli.metrics.library import compute, episode_metric, episode_metrics, unwrapped_pitch
-from lapp_cli.spec import load_task
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS, built_in
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it

@@ -15,8 +15,8 @@ from rich.console import Console
 from lapp_cli.predictor import PreferenceReward
 from lapp_cli.predictor.fit_command import run_fit
 from lapp_cli.predictor.synthetic import labelled_pairs
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import PreferenceSpec, TaskInfo, TaskSpec
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 torch.set_num_threads(1)

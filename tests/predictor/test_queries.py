@@ -15,9 +15,10 @@ from lapp_cli.predictor import PreferenceReward, fit_pairs
 from lapp_cli.predictor.features import FeatureLayout
 from lapp_cli.predictor.networks import NetConfig
 from lapp_cli.predictor.queries import QueryPlan, choose, pair_probabilities, planned_pairs, select_queries
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.spec.models import QuerySpec
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS, saved_pairs
 
 SPEC = load_task(TASKS / "plane.toml")

@@ -22,9 +22,9 @@ from lapp_backends.mujoco import MujocoBackend
 from lapp_cli.metrics.library import episode_metric
 from lapp_cli.rewards import REWARD_TERMS
 from lapp_cli.rewards.compose import RewardComposer
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import RewardTermSpec
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS, built_in
 
 torch.set_num_threads(1)

@@ -22,8 +22,9 @@ from lapp_backends.robots import default_joint_angles, load_robot
 
 from lapp_cli.evaluation import metrics as em
 from lapp_cli.predictor.features import FeatureLayout
-from lapp_cli.spec import SpecError, TaskSpec, dumps_toml, load_task, models
+from lapp_cli.spec import SpecError, TaskSpec, dumps_toml, models
 from lapp_cli.spec.loader import parse_override
+from lapp_cli.validate import load_task
 from tests.conftest import DATA, LAPP, ROOT, TASKS, legged_task_files
 
 SNAPSHOT = json.loads((DATA / "task_lists_snapshot.json").read_text())

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from pydantic import BaseModel
 
-from lapp_cli.spec import TaskSpec, load_task, models
+from lapp_cli.spec import SpecError, TaskSpec, models, resolved_dict
+from lapp_cli.spec.loader import dumps_toml
+from lapp_cli.spec.models import schema_rows
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 pytestmark = pytest.mark.unit
@@ -46,3 +51,27 @@ def test_every_field_has_a_description() -> None:
     keys = {row[0] for row in rows}
     assert {"teacher.criteria.NAME.weight", "teacher.criteria.NAME.order", "state.predictor.NAME.enabled",
             "observation.policy.NAME.scale", "eval.success.conditions.NAME.min", "reward.NAME.weight"} <= keys
+
+
+# --- the task file a spec was loaded from: a field the loader alone sets -----------------------------------
+
+
+def test_a_loaded_spec_names_its_file_and_no_dump_carries_it(tmp_path: Path) -> None:
+    task = tmp_path / "mine.toml"
+    task.write_text('[task]\nname = "mine"\nextends = "plane.toml"\n')
+    (tmp_path / "plane.toml").write_text((TASKS / "plane.toml").read_text())
+    spec = load_task(task)
+    assert spec.source_file == task.resolve()
+    assert "source_file" not in resolved_dict(spec)
+    assert "source_file" not in dumps_toml(spec)
+    assert "source_file" not in spec.model_dump()
+    assert not any(row[0].startswith("source_file") for row in schema_rows())
+
+
+def test_a_task_file_cannot_set_the_source_file(tmp_path: Path) -> None:
+    task = tmp_path / "mine.toml"
+    task.write_text('source_file = "/etc/passwd"\n[task]\nname = "mine"\nextends = "plane.toml"\n')
+    (tmp_path / "plane.toml").write_text((TASKS / "plane.toml").read_text())
+    with pytest.raises(SpecError) as err:
+        load_task(task)
+    assert f"{task}: source_file: unknown key" in str(err.value)

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from lapp_cli.prompts import template_path
-from lapp_cli.spec import load_task
 from lapp_cli.spec.profiles import PROFILES, flat
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 pytestmark = pytest.mark.unit

@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from lapp_cli.spec import SpecError, load_task, resolved_dict
+from lapp_cli.spec import SpecError, resolved_dict
 from lapp_cli.spec.loader import dumps_toml
 from lapp_cli.spec.secrets import check_sendable
+from lapp_cli.validate import load_task
 from tests.conftest import LAPP, ROOT, TASKS
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from lapp_cli.spec import load_task
 from lapp_cli.training.init_from import layout_differences, split_source
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 pytestmark = pytest.mark.unit

@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from lapp_cli.spec import load_task
 from lapp_cli.training.loop import Trainer
 from lapp_cli.training.run import _new_run, resolve_init_source
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 from tests.conftest import SMALL, TASKS
 
 pytestmark = pytest.mark.e2e  # a real 4-iteration training run

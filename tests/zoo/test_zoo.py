@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from lapp_cli.spec import load_task
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 from tests.conftest import LAPP, ROOT, SMALL, TASKS
 
 ZOO = ROOT / "zoo"

@@ -29,24 +29,11 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator
 
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.spec.models import Strict
-
-
-class Bound(Strict):
-    min: float | None = Field(None, description="holds when the metric's mean >= min")
-    max: float | None = Field(None, description="holds when the metric's mean <= max")
-
-    @model_validator(mode="after")
-    def _bounded(self) -> Bound:
-        if self.min is None and self.max is None:
-            raise ValueError("give min, max or both")
-        return self
-
-    def holds(self, value: float) -> bool:
-        return (self.min is None or value >= self.min) and (self.max is None or value <= self.max)
+from lapp_cli.spec.loader import apply_overrides, read_toml
+from lapp_cli.spec.models import Bound, Strict
 
 
 class SweepEval(Strict):
@@ -118,8 +105,6 @@ class SweepSpec(Strict):
 def load_sweep(path: str | Path, overrides: list[str] | None = None) -> SweepSpec:
     """The sweep file with ``--set KEY=VALUE`` overrides of its own keys (e.g. ``sweep.init_from="runs/..."``),
     validated; SpecError naming the file and each bad key otherwise."""
-    from lapp_cli.spec.loader import apply_overrides, read_toml
-
     path = Path(path)
     if not path.is_file():
         raise SpecError(path, None, "sweep file not found")

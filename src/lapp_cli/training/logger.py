@@ -23,7 +23,9 @@ from typing import Any
 import numpy as np
 
 from lapp_cli.spec.errors import SpecError
+from lapp_cli.spec.loader import resolved_dict
 from lapp_cli.spec.models import TaskSpec
+from lapp_cli.training.ppo_config import logger_config, rsl_rl_config
 
 WANDB_INSTALL = "pip install 'lapp-cli[wandb]'"
 LABEL_COUNTERS = ("errors", "ties", "dropped", "request_errors", "failed_prompts", "failed_rounds",
@@ -45,7 +47,7 @@ def mean_env_logs(logs: Iterable[Mapping[str, Any]]) -> dict[str, float]:
 def check_logger_ready(spec: TaskSpec) -> None:
     """Before any rollout: the package ``train.logger`` needs is installed (looked up, not imported)."""
     if spec.train.logger == "wandb" and importlib.util.find_spec("wandb") is None:
-        raise SpecError(getattr(spec, "_source", None), "train.logger",
+        raise SpecError(spec.source_file, "train.logger",
                         f"'wandb' needs the wandb package, which is not installed: {WANDB_INSTALL}")
 
 
@@ -69,9 +71,6 @@ class RunLogger:
         check_logger_ready(spec)
         import wandb
         from rsl_rl.utils import resolve_class
-
-        from lapp_cli.spec.loader import resolved_dict
-        from lapp_cli.training.ppo_config import logger_config, rsl_rl_config
 
         config = logger_config(spec.train)
         run_folder = self.events.parent

@@ -18,9 +18,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from lapp_cli import __version__
+from lapp_cli.evaluation import metrics as eval_metrics
+from lapp_cli.evaluation.commands import _command_used, evaluate
+from lapp_cli.io import atomic_write, check_writable, load_tensors
 from lapp_cli.spec.errors import SpecError, note_line
-from lapp_cli.sweep.spec import Bound
+from lapp_cli.spec.models import Bound
 from lapp_cli.training.rundir import RunDir, read_meta
+from lapp_cli.validate import load_task
 from lapp_cli.zoo import PREFIX
 from lapp_cli.zoo import entries as zoo
 from lapp_cli.zoo.entries import CARD, Card, Entry, read_card
@@ -145,11 +150,6 @@ def add_entry(run_arg: str, name: str, zoo_dir: Path, claims: Sequence[str], *, 
               command: float | None = None, episodes: int = 10, metric: str = "all", claim_episodes: int = 2,
               force: bool = False, say: Callable[[str], None] = print) -> Entry:
     """Write ``zoo_dir/name`` from ``run_arg``'s ``checkpoint`` and return the entry (files checked)."""
-    from lapp_cli import __version__
-    from lapp_cli.evaluation import metrics as eval_metrics
-    from lapp_cli.io import check_writable
-    from lapp_cli.spec import load_task
-
     if not zoo.NAME.fullmatch(name):
         raise SpecError(None, "--name", f"{name[:70]!r}: expected lower-case letters, digits, '-' and '_' "
                         "(at most 64), starting with a letter or digit")
@@ -175,9 +175,6 @@ def add_entry(run_arg: str, name: str, zoo_dir: Path, claims: Sequence[str], *, 
     check_writable(zoo_dir, "--zoo-dir", directory=True)
     meta = read_meta(source)
     iteration = int(meta["iteration"])
-
-    from lapp_cli.evaluation.commands import _command_used, evaluate
-    from lapp_cli.io import load_tensors
 
     saved = load_tensors(source / "policy.pt", "policy checkpoint")
     shapes = zoo.check_policy_fits(saved, source / "policy.pt", spec, run.spec_file)
@@ -247,8 +244,6 @@ def add_entry(run_arg: str, name: str, zoo_dir: Path, claims: Sequence[str], *, 
 def _write_run_part(tmp: Path, run: RunDir, spec: Any, source: Path, saved: dict, meta: dict) -> str:
     """The files that make ``tmp`` a run with one complete checkpoint; returns the policy's relative path."""
     import torch
-
-    from lapp_cli.io import atomic_write
 
     checkpoint = tmp / "checkpoints" / source.name
     checkpoint.mkdir(parents=True)

@@ -19,10 +19,13 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from lapp_cli.io import load_tensors
 from lapp_cli.spec.errors import SpecError
-from lapp_cli.spec.models import Strict
-from lapp_cli.sweep.spec import Bound
+from lapp_cli.spec.models import Bound, Strict
+from lapp_cli.tasks import LOCAL, SHIPPED, _is_dir, shipped_dir
+from lapp_cli.training.init_from import describe_layout, layout_sizes
 from lapp_cli.training.rundir import RunDir
+from lapp_cli.validate import load_task
 from lapp_cli.zoo import PREFIX
 
 if sys.version_info >= (3, 11):
@@ -143,8 +146,6 @@ def bound_text(bound: Bound) -> str:
 
 def zoo_sources() -> list[tuple[str, Path]]:
     """The zoo folders that exist, in lookup order, each with where it comes from (as ``task_sources``)."""
-    from lapp_cli.tasks import LOCAL, SHIPPED, _is_dir, shipped_dir
-
     candidates = []
     if os.environ.get("LAPP_ZOO_DIR"):
         candidates.append((ENV_DIR, Path(os.environ["LAPP_ZOO_DIR"])))
@@ -303,8 +304,6 @@ def network_shapes(saved: dict, file: Path) -> dict[str, Any]:
 def check_policy_fits(saved: dict, file: Path, spec: Any, spec_file: Path) -> dict[str, Any]:
     """SpecError naming both layouts when the networks in ``saved`` are not the ones ``spec`` builds (an
     entry's policy and spec that do not belong together); returns the shapes."""
-    from lapp_cli.training.init_from import describe_layout, layout_sizes
-
     got = network_shapes(saved, file)
     obs, critic_obs, actions = layout_sizes(spec)
     want = {"observation_values": obs, "actor_hidden": list(spec.ppo.actor_hidden), "actions": actions,
@@ -349,9 +348,6 @@ class ZooRun(RunDir):
     def select_checkpoint(self, which: str | int = "latest") -> tuple[Path, str | None]:
         path, note = super().select_checkpoint(which)
         if not self._fits:  # before any runner is built from the spec: both layouts named, not a size error
-            from lapp_cli.io import load_tensors
-            from lapp_cli.spec import load_task
-
             file = path / "policy.pt"
             check_policy_fits(load_tensors(file, "policy checkpoint"), file,
                               load_task(self.spec_file, from_run=True), self.spec_file)

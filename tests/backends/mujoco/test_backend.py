@@ -12,8 +12,8 @@ import torch
 from lapp_backends.mujoco import MujocoBackend
 from lapp_backends.robots import load_robot
 
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import SimSpec
+from lapp_cli.validate import load_task
 from tests.conftest import ROOT
 
 torch.set_num_threads(1)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import load_task
+from lapp_cli.validate import load_task
 from tests.conftest import ROOT, WARP_DEVICE
 
 REPO = ROOT

@@ -17,9 +17,10 @@ from lapp_backends.pybullet import PybulletBackend
 from lapp_backends.robots import ROBOTS_DIR, load_robot
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
 from lapp_cli.spec.models import SimSpec
 from lapp_cli.state import schema_for
+from lapp_cli.validate import load_task
 from tests.backends.conftest import trot_action
 from tests.conftest import legged_task_files
 

@@ -7,7 +7,8 @@ import torch
 from lapp_backends.pybullet.support import SUPPORTED_TERRAINS
 
 from lapp_cli.env import TaskEnv
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS, legged_task_files
 
 torch.set_num_threads(1)

@@ -11,8 +11,8 @@ import torch
 from lapp_backends.common import like
 from lapp_backends.mujoco import MujocoBackend
 
-from lapp_cli.spec import load_task
 from lapp_cli.spec.models import InitSpec, TerrainSpec
+from lapp_cli.validate import load_task
 from tests.backends.conftest import trot_action
 from tests.conftest import LAPP, ROOT, SMALL, TASKS, WARP_DEVICE
 

@@ -7,7 +7,8 @@ import importlib.util
 import pytest
 import torch
 
-from lapp_cli.spec import SpecError, load_task
+from lapp_cli.spec import SpecError
+from lapp_cli.validate import load_task
 from tests.conftest import TASKS
 
 pytest.importorskip("mujoco_warp", reason="the warp extra is not installed (pip install 'lapp-cli[warp]')")

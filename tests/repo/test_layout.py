@@ -22,11 +22,12 @@ SIMULATORS = tuple(sorted(p.parent.name for p in (ROOT / "backends").glob("*/__i
 
 
 def mirrored(test_file: Path) -> Path | None:
-    """The source file ``tests/<dir>/test_<m>.py`` stands for (None: tests/e2e names a scenario, not a module);
+    """The source file ``tests/<dir>/test_<m>.py`` stands for (None: tests/e2e names a scenario and tests/repo a
+    check of the repository as a whole, not a module);
     raises ValueError for a test file outside the layout."""
     *dirs, name = test_file.relative_to(TESTS).parts
     module = name.removeprefix("test_").removesuffix(".py")
-    if dirs == ["e2e"]:
+    if dirs in (["e2e"], ["repo"]):
         return None
     if dirs == ["core"]:
         return ROOT / "src" / "lapp_cli" / f"{module}.py"
@@ -46,8 +47,6 @@ def layout_problems() -> list[str]:
     for path in sorted(TESTS.rglob("*.py")):
         rel = path.relative_to(ROOT)
         if path.is_relative_to(TESTS / "data") or path.name in ("__init__.py", "conftest.py"):
-            continue
-        if path == Path(__file__).resolve():
             continue
         if not path.name.startswith("test_"):
             problems.append(f"{rel}: helpers go in the conftest.py of the folders that use them")
@@ -78,6 +77,7 @@ def test_the_layout_rule_maps_a_module_to_its_test_file_and_refuses_strays() -> 
     assert mirrored(TESTS / "backends" / "mujoco" / "test_mujoco.py") == ROOT / "backends/mujoco/__init__.py"
     assert mirrored(TESTS / "backends" / "test_terrain.py") == ROOT / "backends/terrain.py"
     assert mirrored(TESTS / "e2e" / "test_anything.py") is None
+    assert mirrored(TESTS / "repo" / "test_layout.py") is None
     for stray in (TESTS / "test_run_safety.py", TESTS / "core" / "more" / "test_cli.py", TESTS / "misc" / "test_x.py"):
         with pytest.raises(ValueError, match="not a folder of the layout"):
             mirrored(stray)
