@@ -9,6 +9,7 @@ import io
 import json
 import os
 import shutil
+import subprocess
 import sys
 import textwrap
 import time
@@ -128,6 +129,36 @@ def arm(tmp_path: Path) -> Path:
     """A scratch copy of tests/data/arm: the arm's robot, family and reach task files."""
     shutil.copytree(ARM, tmp_path / "arm")
     return tmp_path / "arm"
+
+
+def run_lapp(*args: str, cwd: Path = ROOT, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    """The `lapp` console script: its exit code, stdout and stderr."""
+    return subprocess.run([LAPP, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+
+
+def write_file(path: Path, text: str | bytes) -> Path:
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    else:
+        path.write_text(text)
+    return path
+
+
+def lapp_in_process(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str
+                    ) -> tuple[int, str, str]:
+    """The `lapp` entry point in this process: (exit code, stdout, stderr); a traceback raises here."""
+    from lapp_cli import cli
+
+    capsys.readouterr()
+    monkeypatch.setattr(sys, "argv", ["lapp", *args])
+    monkeypatch.setenv("COLUMNS", "250")
+    try:
+        cli.main()
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    out, err = capsys.readouterr()
+    return code, out, err
 
 
 def make_trainer(tmp_path: Path, *extra: str, task: str = "plane.toml") -> Trainer:

@@ -10,7 +10,6 @@ import io
 import json
 import re
 import shutil
-import sys
 import threading
 import time
 import zipfile
@@ -20,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapp_cli import cli
 from lapp_cli.labels import make_labeller
 from lapp_cli.labels.cache import FILE_NAME, CachedReply, ReplyCache
 from lapp_cli.labels.loopback import LoopbackServer
@@ -30,6 +28,7 @@ from lapp_cli.prompts import count_tokens
 from lapp_cli.state import schema_for
 from lapp_cli.validate import load_task
 from tests.conftest import ROOT
+from tests.conftest import lapp_in_process as lapp
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 TASK = str(ROOT / "tasks" / "plane.toml")
@@ -47,20 +46,6 @@ def random_pairs(n: int, seed: int = 0) -> PairSet:
     segs["feet_contacts"] = (segs["feet_contacts"] > 0).astype(float)
     segs["projected_gravity"][..., 2] = -1.0
     return PairSet.new(segs, pair_id=np.arange(2000 + seed, 2000 + seed + n), meta={"dt": 0.02, "task": "plane"})
-
-
-def lapp(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    """Run the `lapp` entry point in this process: (exit code, stdout, stderr). Any traceback raises here."""
-    capsys.readouterr()
-    monkeypatch.setattr(sys, "argv", ["lapp", *args])
-    monkeypatch.setenv("COLUMNS", "250")
-    try:
-        cli.main()
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def llm_sets(url: str, cache: Path, **extra: object) -> list[str]:

@@ -9,7 +9,6 @@ import io
 import os
 import re
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,13 +16,13 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from lapp_cli import cli
 from lapp_cli.labels.commands import estimate_bill, rollout_pairs, run_label_dry_run
 from lapp_cli.labels.loopback import LoopbackServer
 from lapp_cli.pairs import PairSet
 from lapp_cli.state import schema_for
 from lapp_cli.validate import load_task
 from tests.conftest import LAPP, SMALL, TASKS
+from tests.conftest import lapp_in_process as lapp
 
 PLANE = str(TASKS / "plane.toml")
 KEY_ENV = "LAPP_PREFLIGHT_KEY"
@@ -46,20 +45,6 @@ def no_keys_env(tmp_path: Path, **extra: str) -> dict[str, str]:
     """This environment without any provider key, HOME in the scratch folder (so a cache made is seen)."""
     env = {k: v for k, v in os.environ.items() if k not in ("OPENAI_API_KEY", KEY_ENV, UNSET)}
     return {**env, "HOME": str(tmp_path), "COLUMNS": "250", **extra}
-
-
-def lapp(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    """The `lapp` entry point in this process: (exit code, stdout, stderr); a traceback raises here."""
-    capsys.readouterr()
-    monkeypatch.setattr(sys, "argv", ["lapp", *args])
-    monkeypatch.setenv("COLUMNS", "250")
-    try:
-        cli.main()
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def one_error_line(err: str, *needles: str) -> str:
@@ -86,6 +71,7 @@ def test_train_without_the_providers_key_exits_2_at_once_and_leaves_no_run_folde
     elapsed = time.monotonic() - start
     assert proc.returncode == 2, proc.stdout + proc.stderr
     line = one_error_line(proc.stderr, "OPENAI_API_KEY", "llm.api_key_env", "not set")
+    assert line.startswith("error: --llm: llm.labeller: "), line  # the flag that set the model, as other flags
     assert "initial rollout" not in proc.stdout and "run directory" not in proc.stdout, proc.stdout
     assert elapsed < 60, f"{elapsed:.0f} s: the check must come before any rollout ({line})"
     assert not (tmp_path / "runs").exists() and not (tmp_path / ".cache" / "lapp").exists()

@@ -12,11 +12,11 @@ from lapp_cli.pairs import PairSet
 from lapp_cli.spec.models import CriterionSpec, TeacherSpec
 from lapp_cli.validate import load_task
 from tests.conftest import TASKS
+from tests.labels.conftest import DT, T, tracking_pairs
 
 pytestmark = pytest.mark.unit
 
 
-T, DT = 24, 0.02
 
 
 # --- constructed segments -------------------------------------------------------------------------------
@@ -126,15 +126,6 @@ def test_backflip_prefers_more_backward_rotation() -> None:
 
 
 # --- noise models -------------------------------------------------------------------------------------
-
-
-def tracking_pairs(n: int, seed: int = 0) -> tuple[PairSet, np.ndarray]:
-    """Pairs differing only in tracking error, and the exact score difference s1 - s0 (weight -1)."""
-    rng = np.random.default_rng(seed)
-    err = rng.uniform(0, 1, (n, 2))
-    segs = {"command": np.zeros((n, 2, T, 3), dtype=np.float32), "base_lin_vel": np.zeros((n, 2, T, 3))}
-    segs["base_lin_vel"][..., 0] = err[..., None]
-    return PairSet.new(segs, meta={"dt": DT}), -(err[:, 1] - err[:, 0])
 
 
 def teacher(**noise: float) -> ScriptedTeacher:

@@ -25,7 +25,9 @@ from lapp_cli.predictor.features import FeatureLayout
 from lapp_cli.spec import SpecError, TaskSpec, dumps_toml, models
 from lapp_cli.spec.loader import parse_override
 from lapp_cli.validate import load_task
-from tests.conftest import DATA, LAPP, ROOT, TASKS, legged_task_files
+from tests.conftest import DATA, LAPP, TASKS, legged_task_files
+from tests.conftest import run_lapp as lapp
+from tests.conftest import write_file as write
 
 SNAPSHOT = json.loads((DATA / "task_lists_snapshot.json").read_text())
 
@@ -409,18 +411,6 @@ def test_pybullet_support_is_checked_at_validation() -> None:
     with pytest.raises(SpecError, match="not supported on pybullet") as err:
         load_task(TASKS / "plane.toml", ["sim.backend=pybullet", "sim.robot=menagerie:unitree_go2"])
     assert err.value.key == "sim.robot"
-
-
-def write(path: Path, text: str | bytes) -> Path:
-    if isinstance(text, bytes):
-        path.write_bytes(text)
-    else:
-        path.write_text(text)
-    return path
-
-
-def lapp(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([LAPP, *args], cwd=cwd, capture_output=True, text=True, timeout=120)
 
 
 # --- several problems -----------------------------------------------------------------------------------

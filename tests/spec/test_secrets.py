@@ -12,7 +12,9 @@ from lapp_cli.spec import SpecError, resolved_dict
 from lapp_cli.spec.loader import dumps_toml
 from lapp_cli.spec.secrets import check_sendable
 from lapp_cli.validate import load_task
-from tests.conftest import LAPP, ROOT, TASKS
+from tests.conftest import LAPP, TASKS
+from tests.conftest import run_lapp as lapp
+from tests.conftest import write_file as write
 
 
 @pytest.mark.unit
@@ -76,18 +78,6 @@ def test_a_redacted_spec_reloads_but_refuses_to_send_the_marker(tmp_path: Path) 
 
 
 SECRET = "sk-live-0123456789abcdefSECRET"
-
-
-def write(path: Path, text: str | bytes) -> Path:
-    if isinstance(text, bytes):
-        path.write_bytes(text)
-    else:
-        path.write_text(text)
-    return path
-
-
-def lapp(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([LAPP, *args], cwd=cwd, capture_output=True, text=True, timeout=120)
 
 
 # --- secrets --------------------------------------------------------------------------------------------

@@ -21,11 +21,10 @@ from typing import Any
 
 import pytest
 
-from lapp_cli import cli
 from lapp_cli.spec import SpecError
 from lapp_cli.training.logger import RunLogger
 from lapp_cli.validate import load_task
-from tests.conftest import LAPP, SMALL, TASKS
+from tests.conftest import LAPP, SMALL, TASKS, lapp_in_process
 
 BLOCK = 32768  # the LevelDB log format's block; each record chunk has a 7-byte header
 
@@ -103,19 +102,6 @@ def wandb_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[
     assert not left, f"wandb processes outlived the test: {left}"
 
 
-def lapp_inline(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
-    """The `lapp` entry point in this process: (exit code, stderr)."""
-    capsys.readouterr()
-    monkeypatch.setattr(sys, "argv", ["lapp", *args])
-    monkeypatch.setenv("COLUMNS", "250")
-    try:
-        cli.main()
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    return code, capsys.readouterr().err
-
-
 @pytest.mark.e2e
 def test_wandb_run_holds_ppo_losses_and_lapp_scalars(tmp_path: Path, wandb_env: dict[str, str]) -> None:
     sets = [*SMALL, "train.iterations=2", "train.save_interval=2", "preference.relabel_interval=1",
@@ -187,7 +173,7 @@ def test_wandb_keeps_a_round_that_reaches_the_logger_after_later_iterations(
 def test_wandb_logger_without_wandb_is_exit_2_before_a_run_folder(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setitem(sys.modules, "wandb", None)  # what an install without the extra finds
-    code, err = lapp_inline(monkeypatch, capsys, "train", str(TASKS / "plane.toml"), "--run-dir",
+    code, _, err = lapp_in_process(monkeypatch, capsys, "train", str(TASKS / "plane.toml"), "--run-dir",
                             str(tmp_path / "runs"), "--set", "train.logger=wandb")
     assert code == 2
     assert len(err.strip().splitlines()) == 1, err
@@ -199,7 +185,7 @@ def test_wandb_logger_without_wandb_is_exit_2_before_a_run_folder(
 def test_unknown_logger_is_exit_2_naming_the_key_and_the_choices(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     assert load_task(TASKS / "plane.toml").train.logger == "tensorboard"
-    code, err = lapp_inline(monkeypatch, capsys, "train", str(TASKS / "plane.toml"), "--run-dir",
+    code, _, err = lapp_in_process(monkeypatch, capsys, "train", str(TASKS / "plane.toml"), "--run-dir",
                             str(tmp_path / "runs"), "--set", "train.logger=neptune")
     assert code == 2
     assert len(err.strip().splitlines()) == 1, err
