@@ -107,8 +107,7 @@ def test_each_shipped_task_caps_above_its_default_schedules_bill(task: str) -> N
 
     torch.set_num_threads(1)
     spec = load_task(TASKS / f"{task}.toml", ["llm.labeller='openai/gpt-4o-mini'"])
-    if not spec.preference.enabled:
-        pytest.skip("no labeller")
+    assert spec.preference.enabled, f"{task}: every shipped task labels, so every one has a bill to cap"
     bill = estimate_bill(spec, rollout_pairs(spec, spec.prompt.pairs_per_prompt))
     assert cap_reached(spec, bill) is None
     # even if every reply ran to max_tokens, with a quarter to spare for a policy's longer prompts
