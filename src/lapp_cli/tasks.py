@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import difflib
 import os
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 from lapp_cli.spec.errors import SpecError
 
-ENV_DIR = "$LAPP_TASKS_DIR"
 LOCAL = "local"
 SHIPPED = "shipped"
 
@@ -29,25 +29,30 @@ def shipped_dir() -> Path:
     return here.parents[1]
 
 
-def task_sources() -> list[tuple[str, Path]]:
-    """The task folders that exist, in lookup order, each with where it comes from ($LAPP_TASKS_DIR, local
-    (./tasks) or shipped).  A folder named twice counts once; the shipped folder is "shipped" even when it is
-    also ./tasks (in the source checkout)."""
+def lookup_sources(env_var: str, folder: str) -> list[tuple[str, Path]]:
+    """The folders named ``folder`` that exist, in lookup order, each with where it comes from ($``env_var``,
+    local (./``folder``) or shipped).  A folder named twice counts once; the shipped folder is "shipped" even
+    when it is also the local one (in the source checkout)."""
     candidates = []
-    if os.environ.get("LAPP_TASKS_DIR"):
-        candidates.append((ENV_DIR, Path(os.environ["LAPP_TASKS_DIR"])))
-    candidates.append((LOCAL, Path.cwd() / "tasks"))
-    shipped = (shipped_dir() / "tasks").resolve()
+    if os.environ.get(env_var):
+        candidates.append((f"${env_var}", Path(os.environ[env_var])))
+    candidates.append((LOCAL, Path.cwd() / folder))
+    shipped = (shipped_dir() / folder).resolve()
     candidates.append((SHIPPED, shipped))
     out: list[tuple[str, Path]] = []
-    for source, folder in candidates:
-        if not _is_dir(folder):
+    for source, candidate in candidates:
+        if not _is_dir(candidate):
             continue
-        resolved = folder.resolve()
+        resolved = candidate.resolve()
         if resolved in [f for _, f in out]:
             continue
         out.append((SHIPPED if resolved == shipped else source, resolved))
     return out
+
+
+def task_sources() -> list[tuple[str, Path]]:
+    """The task folders that exist, in lookup order: $LAPP_TASKS_DIR, ./tasks, then the shipped tasks."""
+    return lookup_sources("LAPP_TASKS_DIR", "tasks")
 
 
 def task_dirs() -> list[Path]:
@@ -56,8 +61,8 @@ def task_dirs() -> list[Path]:
 
 
 @dataclass(frozen=True)
-class TaskFile:
-    """A task name and the file it resolves to; ``shadows``: the sources of same-named files it hides."""
+class Found:
+    """A name and the file or folder it resolves to; ``shadows``: the sources of same-named ones it hides."""
 
     name: str
     path: Path
@@ -65,17 +70,26 @@ class TaskFile:
     shadows: tuple[str, ...] = ()
 
 
-def find_tasks() -> dict[str, TaskFile]:
-    """Every task name in the task folders and the file it resolves to, sorted by name."""
-    found: dict[str, TaskFile] = {}
-    for source, folder in task_sources():
-        for path in sorted(folder.glob("*.toml")):
-            if path.stem not in found:
-                found[path.stem] = TaskFile(path.stem, path, source)
+TaskFile = Found
+
+
+def find_named(sources: list[tuple[str, Path]], items: Callable[[Path], Iterable[tuple[str, Path]]]
+               ) -> dict[str, Found]:
+    """Every name that ``items(folder)`` yields in ``sources``, resolved to the first folder's, sorted by name."""
+    found: dict[str, Found] = {}
+    for source, folder in sources:
+        for name, path in items(folder):
+            if name not in found:
+                found[name] = Found(name, path, source)
             else:
-                first = found[path.stem]
-                found[path.stem] = TaskFile(first.name, first.path, first.source, (*first.shadows, source))
+                first = found[name]
+                found[name] = Found(first.name, first.path, first.source, (*first.shadows, source))
     return dict(sorted(found.items()))
+
+
+def find_tasks() -> dict[str, Found]:
+    """Every task name in the task folders and the file it resolves to, sorted by name."""
+    return find_named(task_sources(), lambda folder: ((p.stem, p) for p in sorted(folder.glob("*.toml"))))
 
 
 def list_tasks() -> list[Path]:

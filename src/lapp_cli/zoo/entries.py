@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import difflib
 import hashlib
-import os
 import re
 import sys
 from dataclasses import dataclass
@@ -22,7 +21,7 @@ from pydantic import ValidationError
 from lapp_cli.io import load_tensors
 from lapp_cli.spec.errors import SpecError
 from lapp_cli.spec.models import Bound, Strict
-from lapp_cli.tasks import LOCAL, SHIPPED, _is_dir, shipped_dir
+from lapp_cli.tasks import Found, find_named, lookup_sources
 from lapp_cli.training.init_from import describe_layout, layout_sizes
 from lapp_cli.training.rundir import RunDir
 from lapp_cli.validate import load_task
@@ -34,7 +33,6 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 CARD = "card.toml"
-ENV_DIR = "$LAPP_ZOO_DIR"
 NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
 OUTPUT_ROOT = Path("runs") / "zoo"  # videos, plots and exports of an entry: never inside the (shipped) entry
 _MLP_WEIGHT = re.compile(r"mlp\.(\d+)\.weight")
@@ -146,45 +144,16 @@ def bound_text(bound: Bound) -> str:
 
 def zoo_sources() -> list[tuple[str, Path]]:
     """The zoo folders that exist, in lookup order, each with where it comes from (as ``task_sources``)."""
-    candidates = []
-    if os.environ.get("LAPP_ZOO_DIR"):
-        candidates.append((ENV_DIR, Path(os.environ["LAPP_ZOO_DIR"])))
-    candidates.append((LOCAL, Path.cwd() / "zoo"))
-    shipped = (shipped_dir() / "zoo").resolve()
-    candidates.append((SHIPPED, shipped))
-    out: list[tuple[str, Path]] = []
-    for source, folder in candidates:
-        if not _is_dir(folder):
-            continue
-        resolved = folder.resolve()
-        if resolved not in [f for _, f in out]:
-            out.append((SHIPPED if resolved == shipped else source, resolved))
-    return out
+    return lookup_sources("LAPP_ZOO_DIR", "zoo")
 
 
-@dataclass(frozen=True)
-class EntryRef:
-    """An entry name, its folder, where it was found, and the sources of same-named entries it hides."""
-
-    name: str
-    path: Path
-    source: str
-    shadows: tuple[str, ...] = ()
+EntryRef = Found  # an entry name, its folder, where it was found, and the sources of entries it hides
 
 
-def find_entries() -> dict[str, EntryRef]:
+def find_entries() -> dict[str, Found]:
     """Every entry name in the zoo folders and the folder it resolves to, sorted by name."""
-    found: dict[str, EntryRef] = {}
-    for source, folder in zoo_sources():
-        for path in sorted(folder.iterdir()):
-            if path.name.startswith(".") or not (path / CARD).is_file():
-                continue
-            if path.name not in found:
-                found[path.name] = EntryRef(path.name, path, source)
-            else:
-                first = found[path.name]
-                found[path.name] = EntryRef(first.name, first.path, first.source, (*first.shadows, source))
-    return dict(sorted(found.items()))
+    return find_named(zoo_sources(), lambda folder: (
+        (p.name, p) for p in sorted(folder.iterdir()) if not p.name.startswith(".") and (p / CARD).is_file()))
 
 
 def find_entry(name: str) -> Entry:
