@@ -38,3 +38,13 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunDir, RunDir]:
 @pytest.fixture(scope="session")
 def lapp_run(runs: tuple[RunDir, RunDir]) -> RunDir:
     return runs[0]
+
+
+def error_line_without(err: str, secret: str, *needles: str) -> str:
+    """``err`` is one ``error:`` line holding every needle, with no traceback and without ``secret``."""
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "Traceback" not in err and secret not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]

@@ -29,6 +29,7 @@ from lapp_cli.state import schema_for
 from lapp_cli.validate import load_task
 from tests.conftest import ROOT
 from tests.conftest import lapp_in_process as lapp
+from tests.e2e.conftest import error_line_without
 
 GO2_STATE = schema_for("go2")  # the legged family's state schema, as the Go2 has it
 TASK = str(ROOT / "tasks" / "plane.toml")
@@ -62,12 +63,7 @@ def llm_sets(url: str, cache: Path, **extra: object) -> list[str]:
 
 
 def one_error_line(err: str, *needles: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err and KEY not in err
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-    return lines[0]
+    return error_line_without(err, KEY, *needles)
 
 
 @pytest.fixture

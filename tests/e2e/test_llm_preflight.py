@@ -23,6 +23,7 @@ from lapp_cli.state import schema_for
 from lapp_cli.validate import load_task
 from tests.conftest import LAPP, SMALL, TASKS
 from tests.conftest import lapp_in_process as lapp
+from tests.e2e.conftest import error_line_without
 
 PLANE = str(TASKS / "plane.toml")
 KEY_ENV = "LAPP_PREFLIGHT_KEY"
@@ -48,12 +49,7 @@ def no_keys_env(tmp_path: Path, **extra: str) -> dict[str, str]:
 
 
 def one_error_line(err: str, *needles: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err and KEY not in err
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-    return lines[0]
+    return error_line_without(err, KEY, *needles)
 
 
 def sets(*items: str) -> list[str]:
